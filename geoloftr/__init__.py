@@ -1,0 +1,1 @@
+"""Geo-LoFTR and LoFTR: models, triplets, supervision, training and shipped weights."""

@@ -1,0 +1,1 @@
+"""MARTIAN: the data side of mars-mbl (sites, products, sun, cameras, rendering)."""

@@ -1,0 +1,94 @@
+"""Atomic writes and dataset manifests: an interrupted run never leaves a half file that looks whole."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from pathlib import Path
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike):
+    """Yield a temporary path beside `path`; rename it onto `path` only if the block succeeds."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".tmp-{path.stem}-", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def write_json(path: str | os.PathLike, obj) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+def read_json(path: str | os.PathLike):
+    return json.loads(Path(path).read_text())
+
+
+class Manifest:
+    """What is complete in a dataset folder, safe for N shards writing into one folder.
+
+    Each shard records its items in `manifest.d/<shard>.json`; `manifest.json` is the merge of all
+    shard files, rewritten atomically after each update, so readers only ever see complete entries.
+    """
+
+    def __init__(self, folder: str | os.PathLike, shard: str = "all", meta: dict | None = None):
+        self.folder = Path(folder)
+        self.shard = shard.replace("/", "-of-")
+        self.meta = meta or {}
+        self._own_path = self.folder / "manifest.d" / f"{self.shard}.json"
+        self.items: dict[str, dict] = {}
+        if self._own_path.exists():
+            self.items = read_json(self._own_path).get("items", {})
+
+    def done(self, key: str) -> bool:
+        return key in self.items
+
+    def add(self, key: str, entry: dict) -> None:
+        self.items[key] = entry
+        write_json(self._own_path, {"meta": self.meta, "items": self.items})
+        self.merge()
+
+    def merge(self) -> dict:
+        merged: dict[str, dict] = {}
+        meta: dict = {}
+        for p in sorted((self.folder / "manifest.d").glob("*.json")):
+            d = read_json(p)
+            meta.update(d.get("meta", {}))
+            merged.update(d.get("items", {}))
+        out = {"meta": meta, "count": len(merged), "items": dict(sorted(merged.items()))}
+        write_json(self.folder / "manifest.json", out)
+        return out
+
+
+def parse_shard(text: str | None) -> tuple[int, int]:
+    """'K/N' (0-based K) or 'auto' (SLURM array / Kubernetes indexed Job) -> (K, N)."""
+    from .errors import UserError
+
+    if text is None or text == "":
+        return 0, 1
+    if text == "auto":
+        env = os.environ
+        if "SLURM_ARRAY_TASK_ID" in env:
+            k = int(env["SLURM_ARRAY_TASK_ID"]) - int(env.get("SLURM_ARRAY_TASK_MIN", "0"))
+            n = int(env.get("SLURM_ARRAY_TASK_COUNT", "1"))
+            return k, n
+        if "JOB_COMPLETION_INDEX" in env:
+            return int(env["JOB_COMPLETION_INDEX"]), int(env.get("MARS_MBL_SHARDS", env.get("JOB_COMPLETIONS", "1")))
+        raise UserError("--shard auto found neither SLURM_ARRAY_TASK_ID nor JOB_COMPLETION_INDEX; pass --shard K/N")
+    try:
+        k, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise UserError(f"--shard {text!r} is not K/N (e.g. 0/4)") from None
+    if n < 1 or not 0 <= k < n:
+        raise UserError(f"--shard {text!r}: need 0 <= K < N")
+    return k, n

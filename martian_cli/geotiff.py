@@ -1,0 +1,246 @@
+"""GeoTIFF read/write with a Mars equirectangular CRS, via tifffile.
+
+Written files carry ModelPixelScale, ModelTiepoint and a GeoKeyDirectory (projected, user-defined
+equirectangular on a Mars sphere, PixelIsArea) that GDAL reads back exactly; float rasters declare NaN
+as no-data (GDAL_NODATA). Reads accept ModelPixelScale+ModelTiepoint or ModelTransformation, and can
+read a window of a large file without loading the whole of it.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import tifffile
+
+from .errors import UserError
+from .fileio import atomic_path
+from .frames import MARS_RADIUS_M, Grid, MarsCRS
+
+TAG_PIXEL_SCALE, TAG_TIEPOINT, TAG_TRANSFORM = 33550, 33922, 34264
+TAG_GEOKEYS, TAG_GEODOUBLES, TAG_GEOASCII, TAG_GDAL_NODATA = 34735, 34736, 34737, 42113
+
+# GeoKey ids (GeoTIFF 1.1 spec)
+GT_MODEL_TYPE, GT_RASTER_TYPE, GT_CITATION = 1024, 1025, 1026
+GEOG_TYPE, GEOG_CITATION, GEOG_DATUM, GEOG_PM = 2048, 2049, 2050, 2051
+GEOG_ANGULAR_UNITS, GEOG_ELLIPSOID, GEOG_SEMI_MAJOR, GEOG_SEMI_MINOR = 2054, 2056, 2057, 2058
+PROJ_CS_TYPE, PCS_CITATION, PROJECTION, PROJ_COORD_TRANS, PROJ_LINEAR_UNITS = 3072, 3073, 3074, 3075, 3076
+PROJ_STD_PARALLEL1, PROJ_FALSE_EASTING, PROJ_FALSE_NORTHING = 3078, 3082, 3083
+PROJ_CENTER_LONG, PROJ_CENTER_LAT = 3088, 3089
+USER_DEFINED, CT_EQUIRECTANGULAR, LINEAR_METER, ANGULAR_DEGREE = 32767, 17, 9001, 9102
+
+
+@dataclass
+class Raster:
+    """A 2-D array on a georeferenced grid."""
+
+    data: np.ndarray
+    grid: Grid
+
+
+def _geokeys(crs: MarsCRS) -> tuple[list[int], list[float], str]:
+    doubles: list[float] = []
+    ascii_parts: list[str] = []
+
+    def dbl(value: float) -> tuple[int, int, int]:
+        doubles.append(float(value))
+        return (TAG_GEODOUBLES, 1, len(doubles) - 1)
+
+    def asc(text: str) -> tuple[int, int, int]:
+        offset = sum(len(p) for p in ascii_parts)
+        ascii_parts.append(text + "|")
+        return (TAG_GEOASCII, len(text) + 1, offset)
+
+    keys = {
+        GT_MODEL_TYPE: (0, 1, 1),  # projected
+        GT_RASTER_TYPE: (0, 1, 1),  # PixelIsArea
+        GT_CITATION: asc("Mars equirectangular"),
+        GEOG_TYPE: (0, 1, USER_DEFINED),
+        GEOG_CITATION: asc("GCS_Mars_2000_Sphere"),
+        GEOG_DATUM: (0, 1, USER_DEFINED),
+        GEOG_PM: (0, 1, 8901),  # reference meridian at 0
+        GEOG_ANGULAR_UNITS: (0, 1, ANGULAR_DEGREE),
+        GEOG_ELLIPSOID: (0, 1, USER_DEFINED),
+        GEOG_SEMI_MAJOR: dbl(crs.radius_m),
+        GEOG_SEMI_MINOR: dbl(crs.radius_m),
+        PROJ_CS_TYPE: (0, 1, USER_DEFINED),
+        PCS_CITATION: asc("Mars_Equirectangular"),
+        PROJECTION: (0, 1, USER_DEFINED),
+        PROJ_COORD_TRANS: (0, 1, CT_EQUIRECTANGULAR),
+        PROJ_LINEAR_UNITS: (0, 1, LINEAR_METER),
+        PROJ_STD_PARALLEL1: dbl(crs.lat_ts_deg),
+        PROJ_FALSE_EASTING: dbl(0.0),
+        PROJ_FALSE_NORTHING: dbl(0.0),
+        PROJ_CENTER_LONG: dbl(crs.lon0_deg),
+        PROJ_CENTER_LAT: dbl(0.0),
+    }
+    directory = [1, 1, 0, len(keys)]
+    for key in sorted(keys):
+        loc, count, value = keys[key]
+        directory += [key, loc, count, value]
+    return directory, doubles, "".join(ascii_parts)
+
+
+def write_geotiff(path: str | os.PathLike, data: np.ndarray, grid: Grid) -> Path:
+    """Write a single-band raster atomically; tiled and deflate-compressed when large."""
+    data = np.asarray(data)
+    if data.ndim != 2 or data.shape != grid.shape:
+        raise ValueError(f"raster shape {data.shape} does not match grid {grid.shape}")
+    directory, doubles, ascii_text = _geokeys(grid.crs)
+    tags = [
+        (TAG_PIXEL_SCALE, "d", 3, (grid.res, grid.res, 0.0), True),
+        (TAG_TIEPOINT, "d", 6, (0.0, 0.0, 0.0, grid.x0, grid.y0, 0.0), True),
+        (TAG_GEOKEYS, "H", len(directory), directory, True),
+        (TAG_GEODOUBLES, "d", len(doubles), doubles, True),
+        (TAG_GEOASCII, "s", 0, ascii_text, True),
+    ]
+    if data.dtype.kind == "f":
+        tags.append((TAG_GDAL_NODATA, "s", 0, "nan", True))
+    large = data.size >= 1024 * 1024
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        tifffile.imwrite(tmp, data, photometric="minisblack", extratags=tags,
+                         tile=(256, 256) if large else None,
+                         compression="zlib" if large else None)
+    return path
+
+
+def _check_file(path) -> Path:
+    path = Path(path)
+    if not path.exists():
+        raise UserError(f"{path}: no such file")
+    if path.is_dir():
+        raise UserError(f"{path}: is a folder, expected a GeoTIFF file")
+    return path
+
+
+def read_grid(path: str | os.PathLike) -> Grid:
+    """Georeferencing of a GeoTIFF without reading its pixels."""
+    path = _check_file(path)
+    try:
+        with tifffile.TiffFile(path) as tif:
+            return _grid_of(tif.pages[0], path)
+    except tifffile.TiffFileError as exc:
+        raise UserError(f"{path}: not a readable TIFF ({exc})") from None
+
+
+def _grid_of(page, path) -> Grid:
+    tags = page.tags
+    if TAG_TRANSFORM in tags:
+        m = np.asarray(tags[TAG_TRANSFORM].value, dtype=np.float64).reshape(4, 4)
+        if abs(m[0, 1]) > 1e-9 * abs(m[0, 0]) or abs(m[1, 0]) > 1e-9 * abs(m[0, 0]):
+            raise UserError(f"{path}: rotated ModelTransformation is not supported; warp it north-up first")
+        sx, sy, x0, y0 = m[0, 0], -m[1, 1], m[0, 3], m[1, 3]
+    elif TAG_PIXEL_SCALE in tags and TAG_TIEPOINT in tags:
+        sx, sy = tags[TAG_PIXEL_SCALE].value[:2]
+        i, j, _, x, y, _ = tags[TAG_TIEPOINT].value[:6]
+        x0, y0 = x - i * sx, y + j * sy
+    else:
+        raise UserError(f"{path}: GeoTIFF has no georeferencing (ModelPixelScale+ModelTiepoint or "
+                        "ModelTransformation); add it with gdal_translate -a_ullr/-a_srs")
+    if sx <= 0 or sy <= 0 or abs(sx - sy) > 1e-6 * sx:
+        raise UserError(f"{path}: pixels must be square and north-up (scale {sx} x {sy}); resample it first")
+    crs = _crs_of(tags)
+    if _raster_is_point(tags):
+        x0, y0 = x0 - 0.5 * sx, y0 + 0.5 * sy
+    return Grid(float(x0), float(y0), float(sx), int(page.imagewidth), int(page.imagelength), crs)
+
+
+def _geokey_values(tags) -> dict[int, object]:
+    if TAG_GEOKEYS not in tags:
+        return {}
+    d = list(tags[TAG_GEOKEYS].value)
+    doubles = list(tags[TAG_GEODOUBLES].value) if TAG_GEODOUBLES in tags else []
+    ascii_text = tags[TAG_GEOASCII].value if TAG_GEOASCII in tags else ""
+    out: dict[int, object] = {}
+    for k in range(d[3]):
+        key, loc, count, value = d[4 + 4 * k: 8 + 4 * k]
+        if loc == 0:
+            out[key] = value
+        elif loc == TAG_GEODOUBLES:
+            out[key] = doubles[value] if count == 1 else doubles[value:value + count]
+        elif loc == TAG_GEOASCII:
+            out[key] = ascii_text[value:value + count - 1]
+    return out
+
+
+def _raster_is_point(tags) -> bool:
+    return _geokey_values(tags).get(GT_RASTER_TYPE) == 2
+
+
+def _crs_of(tags) -> MarsCRS:
+    keys = _geokey_values(tags)
+    radius = float(keys.get(GEOG_SEMI_MAJOR, MARS_RADIUS_M))
+    lat_ts = float(keys.get(PROJ_STD_PARALLEL1, 0.0))
+    lon0 = float(keys.get(PROJ_CENTER_LONG, keys.get(3084, 0.0)))  # 3084: ProjFalseOriginLong
+    return MarsCRS(radius, lat_ts, lon0)
+
+
+def read_geotiff(path: str | os.PathLike, window: tuple[int, int, int, int] | None = None) -> Raster:
+    """Read a GeoTIFF (first band) or a window (col0, row0, width, height) of it.
+
+    Windows of tiled or striped files decode only the segments they touch, so multi-GB mosaics can be
+    cropped on a laptop. Float rasters come back as float32 with no-data as NaN.
+    """
+    path = _check_file(path)
+    try:
+        tif = tifffile.TiffFile(path)
+    except tifffile.TiffFileError as exc:
+        raise UserError(f"{path}: not a readable TIFF ({exc})") from None
+    with tif:
+        page = tif.pages[0]
+        grid = _grid_of(page, path)
+        if window is None:
+            window = (0, 0, grid.width, grid.height)
+        c0, r0, w, h = (int(v) for v in window)
+        if w <= 0 or h <= 0 or c0 < 0 or r0 < 0 or c0 + w > grid.width or r0 + h > grid.height:
+            raise UserError(f"{path}: window {window} lies outside the {grid.width}x{grid.height} raster")
+        data = _read_window(tif, page, c0, r0, w, h)
+        nodata = page.tags[TAG_GDAL_NODATA].value if TAG_GDAL_NODATA in page.tags else None
+    if data.ndim == 3:  # multi-sample: keep the first band
+        data = data[..., 0]
+    if data.dtype.kind == "f" or (nodata not in (None, "", "nan") and data.dtype.kind != "u"):
+        data = data.astype(np.float32)
+        if nodata not in (None, "", "nan"):
+            nd = float(nodata)
+            if math.isfinite(nd):
+                data[data == np.float32(nd)] = np.nan
+    return Raster(data, grid.window(c0, r0, w, h))
+
+
+def _read_window(tif, page, c0, r0, w, h) -> np.ndarray:
+    if c0 == 0 and r0 == 0 and w == page.imagewidth and h == page.imagelength:
+        return page.asarray()
+    if page.is_memmappable:
+        full = page.asarray(out="memmap")
+        return np.array(full[r0:r0 + h, c0:c0 + w])
+    # decode only the segments (tiles or strips) that intersect the window
+    fh = tif.filehandle
+    out = None
+    if page.is_tiled:
+        th, tw = page.tilelength, page.tilewidth
+        tiles_across = -(-page.imagewidth // tw)
+        wanted = [(ti, tj) for ti in range(r0 // th, (r0 + h - 1) // th + 1)
+                  for tj in range(c0 // tw, (c0 + w - 1) // tw + 1)]
+        index = [ti * tiles_across + tj for ti, tj in wanted]
+        seg_h, seg_w = th, tw
+    else:
+        rps = page.rowsperstrip
+        index = list(range(r0 // rps, (r0 + h - 1) // rps + 1))
+        wanted = [(i, 0) for i in index]
+        seg_h, seg_w = rps, page.imagewidth
+    for (ti, tj), k in zip(wanted, index):
+        fh.seek(page.dataoffsets[k])
+        raw = fh.read(page.databytecounts[k])
+        seg, _, _ = page.decode(raw, k)
+        seg = seg.reshape(seg.shape[-3], seg.shape[-2], -1) if seg.ndim >= 3 else seg[..., None]
+        if out is None:
+            out = np.zeros((h, w, seg.shape[-1]), dtype=seg.dtype)
+        y0, x0 = ti * seg_h, tj * seg_w
+        ys, ye = max(r0, y0), min(r0 + h, y0 + seg.shape[0])
+        xs, xe = max(c0, x0), min(c0 + w, x0 + seg.shape[1])
+        out[ys - r0:ye - r0, xs - c0:xe - c0] = seg[ys - y0:ye - y0, xs - x0:xe - x0]
+    return out[..., 0] if out.shape[-1] == 1 else out

@@ -1,0 +1,1 @@
+"""One module per `mars-mbl` subcommand; each is thin: parse, call one library function, print."""
