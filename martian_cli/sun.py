@@ -76,6 +76,7 @@ class SunPosition:
     ltst_hours: float
     ls_deg: float
     heliocentric_distance_au: float
+    utc: dt.datetime
 
 
 def _as_utc(utc: dt.datetime) -> dt.datetime:
@@ -155,8 +156,9 @@ def planetographic_lat(lat_centric_deg: float) -> float:
 def sun_position(utc: dt.datetime, lat_deg: float, lon_east_deg: float) -> SunPosition:
     """Sun elevation above the local horizon and compass azimuth at a planetocentric lat / east lon.
 
-    The local vertical is the ellipsoid normal (planetographic latitude), matching Mars24's
-    planetographic subsolar latitude; on the sphere the two would differ by up to 0.3 deg.
+    The local vertical is the ellipsoid normal (planetographic latitude), as Mars24's planetographic
+    subsolar latitude expects; using the planetocentric latitude as is would tilt the horizon by up to
+    0.34 deg (0.1 deg at Jezero, where this reproduces the paper's EL 39.9 / peak at 11:29 LMST).
     """
     if not -90.0 <= lat_deg <= 90.0:
         raise UserError(f"latitude {lat_deg} is outside -90..90 degrees")
@@ -171,7 +173,7 @@ def sun_position(utc: dt.datetime, lat_deg: float, lon_east_deg: float) -> SunPo
         elevation_deg=math.degrees(math.asin(max(-1.0, min(1.0, up)))),
         azimuth_deg=math.degrees(math.atan2(east, north)) % 360.0,
         lmst_hours=_lmst(t, lon_east_deg), ltst_hours=_ltst(t, lon_east_deg),
-        ls_deg=t.ls_deg, heliocentric_distance_au=t.heliocentric_distance_au,
+        ls_deg=t.ls_deg, heliocentric_distance_au=t.heliocentric_distance_au, utc=_as_utc(utc),
     )
 
 
