@@ -1,0 +1,93 @@
+"""GeoTIFF with a Mars CRS: what we write GDAL reads back exactly; windows of large files; bad inputs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import tifffile
+
+from martian_cli.errors import UserError
+from martian_cli.frames import MARS_RADIUS_M, Grid, MarsCRS
+from martian_cli.geotiff import TAG_TRANSFORM, read_geotiff, read_grid, write_geotiff
+
+rasterio = pytest.importorskip("rasterio")
+
+CRS = MarsCRS(MARS_RADIUS_M, 18.4, 77.45)
+
+
+@pytest.fixture
+def dtm_tif(tmp_path):
+    grid = Grid(-1234.5, 1091234.25, 0.5, 40, 30, CRS)
+    data = np.linspace(-2600.0, -2500.0, 1200, dtype=np.float32).reshape(30, 40)
+    data[3, 4] = np.nan
+    return write_geotiff(tmp_path / "dtm.tif", data, grid), data, grid
+
+
+def test_gdal_reads_transform_mars_sphere_and_nan_nodata(dtm_tif):
+    path, data, grid = dtm_tif
+    with rasterio.open(path) as ds:
+        t, crs, nodata, band = ds.transform, ds.crs, ds.nodata, ds.read(1)
+    assert (t.a, t.b, t.c, t.d, t.e, t.f) == (grid.res, 0.0, grid.x0, 0.0, -grid.res, grid.y0)
+    proj = crs.to_dict()
+    assert proj["proj"] == "eqc" and proj["R"] == MARS_RADIUS_M
+    assert (proj["lat_ts"], proj["lon_0"]) == (CRS.lat_ts_deg, CRS.lon0_deg)
+    assert 'SPHEROID["unnamed",3396190,0]' in crs.to_wkt()  # semi-major 3396190 m, inverse flattening 0
+    assert np.isnan(nodata)
+    np.testing.assert_array_equal(band, data)  # NaN where NaN
+
+
+def test_round_trip_keeps_grid_and_values(dtm_tif, tmp_path):
+    path, data, grid = dtm_tif
+    r = read_geotiff(path)
+    assert r.grid == grid and read_grid(path) == grid
+    np.testing.assert_array_equal(r.data, data)
+    dn = np.arange(1200, dtype=np.uint16).reshape(30, 40).astype(np.uint8)
+    r8 = read_geotiff(write_geotiff(tmp_path / "ortho.tif", dn, grid))
+    assert r8.data.dtype == np.uint8 and r8.grid == grid
+    np.testing.assert_array_equal(r8.data, dn)
+    with rasterio.open(tmp_path / "ortho.tif") as ds:
+        assert ds.nodata is None
+
+
+def test_window_of_a_tiled_compressed_file_equals_the_slice(tmp_path):
+    grid = Grid(0.0, 5000.0, 1.0, 1030, 1100, CRS)
+    rng = np.random.default_rng(0)
+    data = rng.standard_normal(grid.shape).astype(np.float32)
+    path = write_geotiff(tmp_path / "big.tif", data, grid)
+    with tifffile.TiffFile(path) as tif:
+        page = tif.pages[0]
+        assert page.is_tiled and page.compression != 1 and not page.is_memmappable
+    window = (300, 500, 400, 260)  # spans tiles in both directions
+    r = read_geotiff(path, window)
+    np.testing.assert_array_equal(r.data, data[500:760, 300:700])
+    assert r.grid == grid.window(*window)
+    with rasterio.open(path) as ds:
+        np.testing.assert_array_equal(ds.read(1, window=((500, 760), (300, 700))), r.data)
+    with pytest.raises(UserError, match="outside"):
+        read_geotiff(path, (1000, 0, 100, 10))
+
+
+def test_geotiff_without_georeferencing_is_a_user_error(tmp_path):
+    path = tmp_path / "plain.tif"
+    tifffile.imwrite(path, np.zeros((8, 8), np.uint8))
+    for reader in (read_geotiff, read_grid):
+        with pytest.raises(UserError, match="no georeferencing") as exc:
+            reader(path)
+        assert "\n" not in str(exc.value)
+    with pytest.raises(UserError, match="no such file"):
+        read_geotiff(tmp_path / "missing.tif")
+
+
+def test_model_transformation_only_file_reads(tmp_path):
+    res, x0, y0 = 0.25, 4590000.0, 1092000.0
+    matrix = [res, 0, 0, x0, 0, -res, 0, y0, 0, 0, 0, 0, 0, 0, 0, 1]
+    path = tmp_path / "mt.tif"
+    tifffile.imwrite(path, np.ones((16, 24), np.uint8), extratags=[(TAG_TRANSFORM, "d", 16, matrix, True)])
+    g = read_grid(path)
+    assert (g.x0, g.y0, g.res, g.width, g.height) == (x0, y0, res, 24, 16)
+    with rasterio.open(path) as ds:
+        assert (ds.transform.c, ds.transform.f, ds.transform.a) == (x0, y0, res)
+    rotated = [res, 0.1, 0, x0, 0.1, -res, 0, y0, 0, 0, 0, 0, 0, 0, 0, 1]
+    tifffile.imwrite(path, np.ones((4, 4), np.uint8), extratags=[(TAG_TRANSFORM, "d", 16, rotated, True)])
+    with pytest.raises(UserError, match="rotated"):
+        read_grid(path)
