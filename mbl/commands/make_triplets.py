@@ -1,11 +1,60 @@
-"""`mars-mbl make-triplets` (issue #4): not built yet."""
+"""`mars-mbl make-triplets`: training triplets (query, map window, window depth) with ground truth."""
+
+from __future__ import annotations
+
+from pathlib import Path
 
 import typer
 
-from .common import not_built
+from martian_cli.errors import UserError
+
+from .common import out, parse_floats, parse_size, user_errors
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("make-triplets", help="Not built yet (issue #4).", context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
-    def _cmd(ctx: typer.Context):
-        not_built("make-triplets", 4)
+    @app.command("make-triplets")
+    @user_errors
+    def make_triplets_cmd(
+        renders: Path = typer.Option(None, help="Renders folder (maps/, queries/) from `mars-mbl render dataset`."),
+        out_path: Path = typer.Option(..., "--out", help="Triplets folder to write; with --inspect, the PNG file."),
+        inspect: Path = typer.Option(None, help="Triplets folder: draw one triplet (query | window | depth with "
+                                                "ground-truth correspondences) to --out instead of making any."),
+        index: int = typer.Option(0, help="With --inspect: which triplet (0-based, manifest order)."),
+        min_overlap: float = typer.Option(0.25, help="Fraction in (0, 1] of each window's ground area that the "
+                                                     "query footprint must cover."),
+        windows_per_query: int = typer.Option(2, help="Windows per query and map (count)."),
+        size: str = typer.Option("640x480", help="Triplet image size WIDTHxHEIGHT in pixels, multiples of 8."),
+        sun_offsets: str = typer.Option(None, help="Keep (query, map) pairs whose sun offset (map minus query) lies "
+                                                   "in ELMIN:ELMAX,AZMIN:AZMAX degrees; AZ bounds the absolute "
+                                                   "azimuth difference, 0-180. Default: all pairs."),
+        altitude_range: str = typer.Option("64,200", help="MIN,MAX metres: window ground resolutions span the "
+                                                          "query's over this altitude range."),
+        seed: int = typer.Option(0, help="Random seed for window placement and scale."),
+        shard: str = typer.Option(None, help="K/N (0-based) to make every N-th part, or 'auto' (SLURM array, "
+                                             "Kubernetes indexed Job)."),
+        val_fraction: float = typer.Option(0.02, help="Fraction in [0, 1) of queries (by id) held out for validation."),
+        per_file: int = typer.Option(256, help="Triplets per NPZ part file (count)."),
+    ):
+        """Make training triplets from rendered maps and queries, or draw one with --inspect."""
+        from geoloftr.triplets import inspect_triplet, make_triplets  # torch loads only when used
+
+        if inspect is not None and renders is not None:
+            raise UserError("give either --renders (make triplets) or --inspect (draw one), not both")
+        if inspect is not None:
+            info = inspect_triplet(inspect, index, out_path)
+            out.print(f"wrote {info['out']}: triplet {index} ({info['query']} on {info['map']}, overlap "
+                      f"{info['overlap']:.2f}), {info['matches_drawn']} ground-truth matches drawn", highlight=False)
+            return
+        if renders is None:
+            raise UserError("give --renders DATASET/ to make triplets, or --inspect TRIPLETS/ to draw one")
+        width, height = parse_size(size, "--size", multiple=8)
+        alt = parse_floats(altitude_range, 2, "--altitude-range")
+        info = make_triplets(renders, out_path, size=(width, height), windows_per_query=windows_per_query,
+                             min_overlap=min_overlap, sun_offsets=sun_offsets, altitude_range=alt, seed=seed,
+                             shard=shard, val_fraction=val_fraction, per_file=per_file)
+        out.print(f"wrote {info['written']} triplets in {info['parts']} parts to {info['out']} (shard "
+                  f"{info['shard']}, {info['pairs']} query-map pairs); the folder now holds "
+                  f"{info['total_triplets']} triplets", highlight=False)
+        if info["not_found"]:
+            out.print(f"{info['not_found']} windows had no placement inside the map with the overlap and depth "
+                      "coverage asked for (queries near the map edge, or --min-overlap too high)", highlight=False)

@@ -1,0 +1,371 @@
+"""Triplet making: window sampling, the overlap criterion, the on-disk format, the dataset, the CLI.
+
+Most checks run on a renders folder written here from the analytic terrain of `test_warp` (exact
+ray-cast query depth and image, orthographic maps of the same surface), so the ground truth is known
+independently of the code under test.
+"""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from scipy.ndimage import gaussian_filter
+from test_warp import ORIGIN, height, image_grid, raycast_depth
+from typer.testing import CliRunner
+
+from geoloftr import triplets as tp
+from geoloftr import warp
+from martian_cli.fileio import write_json
+from martian_cli.frames import Grid, PinholeCamera, rotation_from_ypr
+from martian_cli.geotiff import write_geotiff
+from mbl.cli import app
+
+Z_TOP = 20.0
+MAP_GRID = Grid(ORIGIN[0] - 40.0, ORIGIN[1] + 40.0, 0.25, 640, 640)  # 160 m square around the ridge
+CAMERA = PinholeCamera(160, 120, 80.0, 80.0, 79.5, 59.5)
+SIZE = "160x120"
+ALT = "30,45"
+QUERIES = {  # id: (local x, local y, altitude, yaw, pitch)
+    "q000": (40.0, -40.0, 40.0, 0.0, 0.0),
+    "q001": (30.0, -50.0, 35.0, 40.0, 10.0),
+    "q002": (55.0, -35.0, 44.0, -70.0, 5.0),
+}
+MAPS = {"m_el40_az180": (40.0, 180.0), "m_el60_az90": (60.0, 90.0)}
+QUERY_SUN = (40.0, 180.0)
+
+_rng = np.random.default_rng(7)
+_WAVES = [(_rng.uniform(0.6, 4.0), _rng.uniform(0, np.pi), _rng.uniform(0, 2 * np.pi)) for _ in range(24)]
+
+
+def albedo(x, y):
+    """A smooth random texture on the ground (wavelengths 1.5-10 m), 0..1."""
+    lx, ly = np.asarray(x) - ORIGIN[0], np.asarray(y) - ORIGIN[1]
+    s = sum(np.sin(k * (np.cos(a) * lx + np.sin(a) * ly) + p) for k, a, p in _WAVES)
+    return 0.5 + 0.45 * np.tanh(s / 3.0)
+
+
+def write_fake_renders(folder):
+    """A renders folder as the renderer writes it, with exact analytic content."""
+    cols, rows = np.meshgrid(np.arange(MAP_GRID.width), np.arange(MAP_GRID.height))
+    gx, gy = MAP_GRID.pixel_to_world(cols, rows)
+    truth = (Z_TOP - height(gx, gy)).astype(np.float32)
+    product = gaussian_filter(truth, 8.0).astype(np.float32)  # a smoothed DTM, with a hole
+    product[500:520, 30:60] = np.nan
+    image = np.round(albedo(gx, gy) * 255).astype(np.uint8)
+    for name, (el, az) in MAPS.items():
+        write_geotiff(folder / "maps" / f"{name}.tif", image, MAP_GRID)
+        write_geotiff(folder / "maps" / f"{name}_depth.tif", product, MAP_GRID)
+        write_geotiff(folder / "maps" / f"{name}_truth_depth.tif", truth, MAP_GRID)
+        write_json(folder / "maps" / f"{name}.json", {"sun": {"elevation_deg": el, "azimuth_deg": az}, "z_top": Z_TOP,
+                                                       "grid": MAP_GRID.to_dict()})
+    uv = image_grid(CAMERA.width, CAMERA.height)
+    for qid, (x, y, alt, yaw, pitch) in QUERIES.items():
+        R = rotation_from_ypr(yaw, pitch, 0.0)
+        C = np.array([ORIGIN[0] + x, ORIGIN[1] + y, alt])
+        depth = raycast_depth(CAMERA, R, C, uv)
+        pts = CAMERA.backproject(R, C, uv, depth)
+        img = np.round(albedo(pts[:, 0], pts[:, 1]) * 255).astype(np.uint8).reshape(CAMERA.height, CAMERA.width)
+        (folder / "queries").mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(folder / "queries" / f"{qid}.png"), img)
+        np.savez_compressed(folder / "queries" / f"{qid}_depth.npz",
+                            depth=depth.reshape(CAMERA.height, CAMERA.width).astype(np.float32))
+        write_json(folder / "queries" / f"{qid}.json", {
+            "camera": CAMERA.to_dict(), "R_world_from_cam": R.tolist(), "center_world": C.tolist(),
+            "sun": {"elevation_deg": QUERY_SUN[0], "azimuth_deg": QUERY_SUN[1]}, "altitude_agl": alt - float(height(C[0], C[1]))})
+    write_json(folder / "manifest.json", {"meta": {}, "count": 0, "items": {}})
+    return folder
+
+
+def run_cli(*args):
+    return CliRunner().invoke(app, ["make-triplets", *map(str, args)])
+
+
+BASE = ("--size", SIZE, "--altitude-range", ALT, "--min-overlap", "0.3", "--windows-per-query", "3",
+        "--per-file", "4", "--val-fraction", "0.34")
+
+
+@pytest.fixture(scope="module")
+def renders(tmp_path_factory):
+    return write_fake_renders(tmp_path_factory.mktemp("renders"))
+
+
+@pytest.fixture(scope="module")
+def made(renders, tmp_path_factory):
+    out = tmp_path_factory.mktemp("trip") / "triplets"
+    res = run_cli("--renders", renders, "--out", out, *BASE)
+    assert res.exit_code == 0, res.output
+    return out
+
+
+def all_arrays(folder):
+    ds = tp.TripletDataset(folder, split="all")
+    return ds, [ds.arrays(i) for i in range(len(ds))]
+
+
+def test_every_pair_gets_its_windows_with_an_index(made):
+    ds, arrays = all_arrays(made)
+    assert len(ds) == len(QUERIES) * len(MAPS) * 3
+    manifest = json.loads((made / "manifest.json").read_text())
+    assert manifest["meta"]["size"] == [160, 120]
+    for e in ds.entries:
+        assert e["overlap"] >= 0.3 and e["query"] in QUERIES and e["map"] in MAPS
+        col0, row0, w, h = e["window"]
+        assert col0 >= 0 and row0 >= 0 and col0 + w <= MAP_GRID.width and row0 + h <= MAP_GRID.height
+        assert abs(h / w - 120 / 160) < 0.01  # aspect kept
+    offsets = {(e["map"], e["sun_offset"]["el"], e["sun_offset"]["az"]) for e in ds.entries}
+    assert offsets == {("m_el40_az180", 0.0, 0.0), ("m_el60_az90", 20.0, -90.0)}
+    scales = [e["res_m"][0] for e in ds.entries]
+    assert max(scales) / min(scales) > 1.2  # varied scale ...
+    assert len({tuple(e["window"][:2]) for e in ds.entries}) == len(ds)  # ... and position
+    a = arrays[0]
+    assert a["image0"].dtype == np.uint8 and a["image1"].shape == (120, 160)
+    assert a["depth1"].dtype == np.float16 and np.nanmax(a["depth1"]) == 1.0
+
+
+def measured_overlap(a) -> float:
+    """Fraction of the window's pixels whose true ground point projects inside the query image."""
+    h, w = a["truth_depth1"].shape
+    uv1 = image_grid(w, h)
+    res = a["res1"]
+    pts = np.stack([(uv1[:, 0] + 0.5) * res[0], -(uv1[:, 1] + 0.5) * res[1],
+                    -a["truth_depth1"].ravel().astype(np.float64)], 1)
+    cam = (pts - a["center0"]) @ a["R_world_from_cam0"]
+    u = a["K0"][0, 0] * cam[:, 0] / cam[:, 2] + a["K0"][0, 2]
+    v = a["K0"][1, 1] * cam[:, 1] / cam[:, 2] + a["K0"][1, 2]
+    h0, w0 = a["depth0"].shape
+    return float(((cam[:, 2] > 0) & (u >= -0.5) & (u <= w0 - 0.5) & (v >= -0.5) & (v <= h0 - 0.5)).mean())
+
+
+def round_trip_errors(a, rng, n=2000):
+    """Query -> window -> query distances (px) where both warps are valid, and the share kept back."""
+    h, w = a["depth0"].shape
+    uv0 = np.stack([rng.uniform(0, w - 1, n), rng.uniform(0, h - 1, n)], 1)
+    uv1, ok1 = warp.warp_query_to_window(a, uv0)
+    back, ok2 = warp.warp_window_to_query(a, uv1)
+    both = (ok1 & ok2).numpy()
+    return np.linalg.norm(back.numpy() - uv0, axis=1)[both], both.sum() / max(1, ok1.numpy().sum())
+
+
+def test_overlap_label_is_measured(made):
+    """A window labelled with overlap f has f of its ground inside the query image (+- 0.02)."""
+    ds, arrays = all_arrays(made)
+    for e, a in zip(ds.entries, arrays, strict=True):
+        assert abs(measured_overlap(a) - e["overlap"]) <= 0.02, e
+
+
+def test_window_truth_is_the_surface_and_depth1_the_product(made):
+    ds, arrays = all_arrays(made)
+    for a in arrays[:4]:
+        uv = image_grid(160, 120)[::37]
+        x = a["origin1"][0] + (uv[:, 0] + 0.5) * a["res1"][0]
+        y = a["origin1"][1] - (uv[:, 1] + 0.5) * a["res1"][1]
+        truth = a["truth_depth1"][uv[:, 1].astype(int), uv[:, 0].astype(int)]
+        np.testing.assert_allclose(truth, Z_TOP - height(x, y), atol=0.02)
+        assert np.nanmax(np.abs(a["depth1"] * 1.0 - a["truth_depth1"] / np.nanmax(a["truth_depth1"]))) > 0.01
+
+
+def test_round_trip_on_stored_triplets(made):
+    ds, arrays = all_arrays(made)
+    rng = np.random.default_rng(0)
+    for a in arrays:
+        err, kept = round_trip_errors(a, rng)
+        assert kept > 0.9 and len(err) > 300
+        assert np.percentile(err, 99.5) < 0.5
+
+
+def test_gt_correspondences_look_alike(made):
+    """Same illumination: patches at ground-truth correspondences correlate, random pairs do not."""
+    ds, arrays = all_arrays(made)
+    a = arrays[0]
+    same, rand = patch_ncc(a, np.random.default_rng(3))
+    assert np.median(same) > 0.8 and np.median(rand) < 0.3
+
+
+def patch_ncc(a, rng, n=200, half=4):
+    """NCC of query patches with the window sampled through the GT warp, and with shuffled positions."""
+    h, w = a["image0"].shape
+    uv0 = np.stack([rng.integers(half, w - half, 4 * n), rng.integers(half, h - half, 4 * n)], 1).astype(float)
+    uv1, ok = warp.warp_query_to_window(a, uv0)
+    uv0, uv1 = uv0[ok.numpy()][:n], uv1.numpy()[ok.numpy()][:n]
+    dv, du = np.mgrid[-half:half + 1, -half:half + 1]
+    offs = np.stack([du.ravel(), dv.ravel()], 1).astype(float)
+    q_img, w_img = a["image0"].astype(np.float32), a["image1"].astype(np.float32)
+
+    def sample(img, pts):
+        return cv2.remap(img, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32), cv2.INTER_LINEAR)
+
+    q_patch = sample(q_img, uv0[:, None, :] + offs[None])
+    # the window patch at the warp of every query patch pixel, so scale and rotation do not matter
+    w_pts, _ = warp.warp_query_to_window(a, (uv0[:, None, :] + offs[None]).reshape(-1, 2))
+    w_patch = sample(w_img, w_pts.numpy().reshape(len(uv0), -1, 2))
+    w_rand = w_patch[rng.permutation(len(uv0))]
+
+    def ncc(p, q):
+        p = p - p.mean(1, keepdims=True)
+        q = q - q.mean(1, keepdims=True)
+        return (p * q).sum(1) / np.sqrt((p * p).sum(1) * (q * q).sum(1) + 1e-9)
+
+    return ncc(q_patch, w_patch), ncc(q_patch, w_rand)
+
+
+def test_dataset_batches_feed_coarse_supervision(made):
+    train, val = tp.TripletDataset(made, "train"), tp.TripletDataset(made, "val")
+    assert len(train) + len(val) == len(QUERIES) * len(MAPS) * 3 and len(val) > 0
+    assert not {e["query"] for e in train.entries} & {e["query"] for e in val.entries}
+    batch = next(iter(torch.utils.data.DataLoader(train, batch_size=3)))
+    assert batch["image0"].shape == (3, 1, 120, 160) and batch["image0"].dtype == torch.float32
+    assert batch["depth1"].shape == (3, 1, 120, 160) and torch.isfinite(batch["depth1"]).all()
+    assert 0 <= batch["image1"].min() and batch["image1"].max() <= 1
+    b_ids, i_ids, j_ids = warp.coarse_matches(batch, scale=8)
+    for b in range(3):
+        assert (b_ids == b).sum() > 10
+
+
+def test_deterministic_and_independent_of_sharding(renders, made, tmp_path):
+    out = tmp_path / "sharded"
+    for k in ("1/3", "0/3", "2/3"):
+        res = run_cli("--renders", renders, "--out", out, *BASE, "--shard", k)
+        assert res.exit_code == 0, res.output
+    ref = json.loads((made / "manifest.json").read_text())
+    got = json.loads((out / "manifest.json").read_text())
+    assert got["items"] == ref["items"]
+    _, a_ref = all_arrays(made)
+    _, a_got = all_arrays(out)
+    for x, y in zip(a_ref, a_got, strict=True):
+        for n in tp.ARRAY_NAMES:
+            np.testing.assert_array_equal(x[n], y[n])
+
+
+def test_resume_skips_done_parts_and_refuses_other_settings(renders, tmp_path):
+    out = tmp_path / "t"
+    assert run_cli("--renders", renders, "--out", out, *BASE, "--shard", "0/2").exit_code == 0
+    first = {p.name: p.stat().st_mtime_ns for p in (out / "parts").iterdir()}
+    res = run_cli("--renders", renders, "--out", out, *BASE)
+    assert res.exit_code == 0 and "wrote 9 triplets" in res.output  # only the other half
+    assert all((out / "parts" / n).stat().st_mtime_ns == t for n, t in first.items())
+    assert len(tp.TripletDataset(out, "all")) == 18
+    res = run_cli("--renders", renders, "--out", out, *BASE, "--seed", "5")
+    assert res.exit_code == 2 and "other settings" in res.output
+
+
+def test_sun_offset_filter_and_wrap(renders, tmp_path):
+    assert tp.sun_offset((40.0, 10.0), (30.0, 350.0)) == (-10.0, -20.0)
+    assert tp.sun_offset((40.0, 350.0), (40.0, 10.0)) == (0.0, 20.0)
+    out = tmp_path / "t"
+    res = run_cli("--renders", renders, "--out", out, *BASE, "--sun-offsets", "10:30,45:180")
+    assert res.exit_code == 0, res.output
+    assert {e["map"] for e in tp.TripletDataset(out, "all").entries} == {"m_el60_az90"}
+
+
+@pytest.mark.parametrize("shape,size", [((480, 640), (160, 120)), ((301, 401), (640, 480)), ((750, 1000), (640, 480))])
+def test_depth_resampling_is_bilinear_point_sampling(shape, size):
+    """Window depths are sampled at the resized pixel centres, NaN next to a hole, never averaged."""
+    from martian_cli.site import sample_pixels
+
+    rng = np.random.default_rng(2)
+    depth = (rng.normal(size=shape) + 30.0).astype(np.float32)
+    depth[40:50, 60:64] = np.nan
+    got = tp.resample_centres(depth, *size)
+    h, w = shape
+    cols = np.clip((np.arange(size[0]) + 0.5) * w / size[0] - 0.5, 0, w - 1)
+    rows = np.clip((np.arange(size[1]) + 0.5) * h / size[1] - 0.5, 0, h - 1)
+    ref = sample_pixels(depth, *np.meshgrid(cols, rows))
+    assert np.array_equal(np.isnan(got), np.isnan(ref))
+    np.testing.assert_allclose(got[~np.isnan(ref)], ref[~np.isnan(ref)], atol=1e-4)
+
+
+def test_overlap_of_polygons():
+    square = np.array([[0, 0], [10, 0], [10, 10], [0, 10]], float)
+    assert tp.overlap_fraction(square, (5, 5, 15, 15)) == pytest.approx(0.25)
+    assert tp.overlap_fraction(square, (2, 2, 4, 4)) == pytest.approx(1.0)
+    assert tp.overlap_fraction(square, (20, 20, 30, 30)) == 0.0
+    tri = np.array([[0, 0], [10, 0], [0, 10]], float)
+    assert tp.overlap_fraction(tri, (0, 0, 10, 10)) == pytest.approx(0.5)
+
+
+def test_inspect_draws_the_triplet(made, tmp_path):
+    png = tmp_path / "t.png"
+    res = run_cli("--inspect", made, "--index", 4, "--out", png)
+    assert res.exit_code == 0, res.output
+    img = cv2.imread(str(png))
+    assert img.shape == (22 + 3 * 120, 3 * 3 * 160, 3)  # a header, then the panels drawn at 3x
+    assert run_cli("--inspect", made, "--index", 99, "--out", tmp_path / "u.png").exit_code == 2
+
+
+def _without(renders, tmp_path, pattern):
+    import shutil
+
+    copy = tmp_path / "renders"
+    shutil.copytree(renders, copy)
+    for p in copy.glob(pattern):
+        p.unlink()
+    return copy
+
+
+@pytest.mark.parametrize("pattern,args,message", [
+    ("maps/*", (), "no maps"),
+    ("queries/*", (), "no queries"),
+    ("queries/q001_depth.npz", (), "no depth"),
+    ("", ("--size", "161x120"), "multiples of 8"),
+    ("", ("--min-overlap", "0"), "(0, 1]"),
+    ("", ("--min-overlap", "1.5"), "(0, 1]"),
+    ("", ("--sun-offsets", "50:60,0:10"), "no (query, map) pair"),
+])
+def test_bad_input_exits_2_and_writes_nothing(renders, tmp_path, pattern, args, message):
+    src = _without(renders, tmp_path, pattern) if pattern else renders
+    out = tmp_path / "out"
+    res = run_cli("--renders", src, "--out", out, *BASE, *args)
+    assert res.exit_code == 2, res.output
+    assert message in res.output and len(res.output.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+# ------------------------------------------------------------------------------ real renders
+
+@pytest.fixture(scope="module")
+def real_triplets(tiny_site, tmp_path_factory):
+    """Triplets from Blender renders of the tiny site: one map and two rotated queries, same sun."""
+    from martian_cli.blender import RenderSettings
+    from martian_cli.render import SiteRenderer, Sun, write_map, write_observation
+
+    out = tmp_path_factory.mktemp("real")
+    sun, settings = Sun(40.0, 180.0), RenderSettings(samples=8)
+    cam = PinholeCamera.from_lens(160, 120, 32.0, 80.0)  # the MARTIAN lens on a 160x120 sensor
+    r = SiteRenderer(tiny_site, settings)
+    write_map(out, "map_el40_az180", r, sun, r.render_map(sun, r.map_grid()))
+    cx, cy = r.surface.grid.center
+    for i, (dx, dy, yaw) in enumerate([(8.0, -6.0, 250.0), (-10.0, 5.0, 100.0)]):
+        # one scene per frame: reusing a scene across terrain rebuilds changed the shading of the
+        # frames after it when this was written (reported on issue 3); ground truth is tested here
+        r = SiteRenderer(tiny_site, settings)
+        pose = r.pose(cx + dx, cy + dy, 28.0, yaw)
+        write_observation(out, f"obs_{i}", r, sun, cam, pose, r.render_observation(sun, cam, pose))
+    # 26-31 m with this lens: 0.41-0.48 m/px, the scale the 0.25 m surface renders sharply at
+    tp.make_triplets(out, out / "triplets", size=(160, 120), windows_per_query=2, min_overlap=0.3,
+                     altitude_range=(26.0, 31.0), progress=False)
+    return out / "triplets"
+
+
+@pytest.mark.slow
+def test_real_renders_patches_at_gt_correspondences_correlate(real_triplets):
+    ds, arrays = all_arrays(real_triplets)
+    assert len(ds) == 4
+    rng = np.random.default_rng(5)
+    for a in arrays:
+        same, rand = patch_ncc(a, rng)
+        assert np.median(same) > 0.8 and np.median(rand) < 0.3, (np.median(same), np.median(rand))
+
+
+@pytest.mark.slow
+def test_real_renders_round_trip_and_overlap(real_triplets):
+    ds, arrays = all_arrays(real_triplets)
+    rng = np.random.default_rng(6)
+    for e, a in zip(ds.entries, arrays, strict=True):
+        err, kept = round_trip_errors(a, rng)
+        assert kept > 0.98 and np.percentile(err, 99.5) < 0.5
+        assert abs(measured_overlap(a) - e["overlap"]) <= 0.02, e
+        assert len(warp.coarse_matches(a)[0]) > 40
