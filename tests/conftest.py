@@ -1,0 +1,24 @@
+"""Shared fixtures: a tiny synthetic site (made once per test session) and an isolated cache."""
+
+from __future__ import annotations
+
+import pytest
+
+from martian_cli.synth import synth_site
+
+
+@pytest.fixture(scope="session")
+def tiny_site(tmp_path_factory):
+    """A 128 m synthetic site (seed 7): 128x128 DTM at 1 m, 512x512 ortho and truth at 0.25 m.
+
+    Shared by the whole session: read it, never write into it.
+    """
+    return synth_site(tmp_path_factory.mktemp("tiny_site"), seed=7, size_m=128.0)
+
+
+@pytest.fixture
+def default_site_env(tmp_path, monkeypatch):
+    """Point MARS_MBL_CACHE at an empty temporary folder (the default site is made there on use)."""
+    cache = tmp_path / "mars-mbl-cache"
+    monkeypatch.setenv("MARS_MBL_CACHE", str(cache))
+    return cache
