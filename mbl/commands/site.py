@@ -48,7 +48,7 @@ def import_cmd(
 def synth_cmd(
     out_dir: Path = typer.Option(..., "--out", help="Site folder to write (new, empty, or an existing site)."),
     seed: int = typer.Option(0, help="Random seed; the same seed gives the same site."),
-    size: float = typer.Option(512.0, help="Side of the square site in metres (whole metres, 32..4096)."),
+    size: float = typer.Option(512.0, help="Side of the square site in metres (whole metres, 32..2048)."),
     bake_sun: str = typer.Option(None, help="Bake acquisition shading into the ortho: EL,AZ in degrees (elevation "
                                             "above the horizon, azimuth clockwise from north). Default: pure albedo."),
 ):
