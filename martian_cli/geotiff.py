@@ -104,7 +104,8 @@ def write_geotiff(path: str | os.PathLike, data: np.ndarray, grid: Grid) -> Path
     with atomic_path(path) as tmp:
         tifffile.imwrite(tmp, data, photometric="minisblack", extratags=tags,
                          tile=(256, 256) if large else None,
-                         compression=("zlib", 1) if large else None)
+                         compression="zlib" if large else None,
+                         compressionargs={"level": 1} if large else None)
     return path
 
 
