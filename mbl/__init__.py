@@ -1,8 +1,7 @@
 """mbl: map-based localization for Mars rotorcraft (the application layer of mars-mbl)."""
 
+# Bound eagerly: a lazy wrapper named `localize` would be replaced by the submodule `mbl.localize`
+# as soon as anything imports it, and `mbl.localize(...)` would stop being callable.
+from .localize import LocalizeConfig, localize
 
-def localize(*args, **kwargs):
-    """Localize one query image against a georeferenced map (see `mbl.localize.localize`)."""
-    from .localize import localize as _localize
-
-    return _localize(*args, **kwargs)
+__all__ = ["LocalizeConfig", "localize"]

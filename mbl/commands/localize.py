@@ -1,11 +1,68 @@
-"""`mars-mbl localize` (issue #6): not built yet."""
+"""`mars-mbl localize`: register one query image to a georeferenced map and print/write the pose."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
 
 import typer
 
-from .common import not_built
+from .common import console, parse_floats, user_errors
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("localize", help="Not built yet (issue #6).", context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
-    def _cmd(ctx: typer.Context):
-        not_built("localize", 6)
+    from mbl.matchers import MATCHERS, default_matcher
+
+    default = default_matcher()
+    default_note = ("geoloftr (shipped weights)" if default == "geoloftr"
+                    else "sift, because no Geo-LoFTR weights are shipped yet (geoloftr/weights/*.pt)")
+
+    @app.command("localize")
+    @user_errors
+    def localize_cmd(
+        query: Path = typer.Argument(..., help="Query image (8/16-bit grayscale PNG or TIFF)."),
+        map_path: Path = typer.Option(..., "--map", help="Georeferenced grayscale map GeoTIFF (e.g. maps/NAME.tif)."),
+        dtm: Optional[Path] = typer.Option(None, "--dtm", help="Elevation GeoTIFF in metres, same CRS, any "
+                                           "resolution; default: the map's NAME_depth.tif with z_top from NAME.json."),
+        camera: Optional[Path] = typer.Option(None, "--camera", help="Camera JSON (pinhole intrinsics in pixels, or a "
+                                              "render sidecar with a camera block); default: QUERY.json."),
+        prior: Optional[str] = typer.Option(None, "--prior", help="Position prior X,Y[,Z] in metres of the map's "
+                                            "CRS (Z is recorded only); default: search the whole map."),
+        search_size: float = typer.Option(1000.0, "--search-size", help="Side of the square search area around "
+                                          "the prior, metres."),
+        prior_sigma: Optional[str] = typer.Option(None, "--prior-sigma", help="Prior standard deviations SX,SY in "
+                                                  "metres: search their 3-sigma box instead of --search-size."),
+        yaw_prior: Optional[float] = typer.Option(None, "--yaw-prior", help="Query heading prior, degrees clockwise "
+                                                  "from north of the image top: the query is turned north-up "
+                                                  "before matching."),
+        matcher: str = typer.Option(default, "--matcher", help=f"One of {', '.join(MATCHERS)}; default "
+                                    f"{default_note}."),
+        weights: Optional[Path] = typer.Option(None, "--weights", help="Checkpoint file for loftr/geoloftr."),
+        out_path: Optional[Path] = typer.Option(None, "--out", help="Write the pose JSON here (default: print "
+                                                "it on stdout)."),
+        viz: Optional[Path] = typer.Option(None, "--viz", help="Write a PNG of the matches (inliers green) and "
+                                           "the query footprint, when there are matches."),
+        cache: Optional[Path] = typer.Option(None, "--cache", help="Folder for map-window features, reused by "
+                                             "later runs on the same map and matcher."),
+    ):
+        """Localize a query image on a map: pose (centre, rotation, lat/lon) in the map's CRS, in JSON.
+
+        Exit 0 with status "ok" or "failed" (with its reason); exit 2 on bad input.
+        """
+        from mbl.localize import LocalizeConfig, localize
+
+        result = localize(
+            query, map_path, dtm=dtm, camera=camera, prior=parse_floats(prior, (2, 3), "--prior"),
+            prior_sigma=parse_floats(prior_sigma, 2, "--prior-sigma"), yaw_prior_deg=yaw_prior,
+            matcher=matcher, weights=weights, cache=cache, config=LocalizeConfig(search_size_m=search_size),
+            out=out_path, viz=viz, progress=True)
+        if out_path is None:
+            typer.echo(json.dumps(result, indent=2))
+        if result["status"] == "ok":
+            x, y, z = result["center_world"]
+            console.print(f"ok: centre ({x:.2f}, {y:.2f}, {z:.2f}) m, lat {result['lat']:.6f} lon "
+                          f"{result['lon']:.6f}; {result['num_inliers']}/{result['num_matches']} inliers, "
+                          f"{result['runtime_s']['total']:.1f} s", highlight=False, soft_wrap=True)
+        else:
+            console.print(f"failed: {result['reason']}", highlight=False, soft_wrap=True)

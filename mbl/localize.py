@@ -1,0 +1,486 @@
+"""Map-based localization of one query image: windows over the search area, matching, RANSAC-PnP.
+
+    result = localize("q.png", "maps/m.tif", dtm="site/dtm.tif", prior=(x, y), matcher="sift")
+
+The query side is encoded once; each map window is read, skipped when its elevation is invalid or it is
+mostly shadow, encoded (or taken from the feature cache) and matched; the most confident matches of all
+windows go through RANSAC-PnP with the map points back-projected through the map grid and elevation.
+The result is a JSON-ready dict; failing to localize is a result (`status` "failed" with a `reason`),
+bad input raises `UserError`.
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from martian_cli.errors import UserError
+from martian_cli.fileio import atomic_path, read_json, write_json
+from martian_cli.frames import Grid, PinholeCamera
+from martian_cli.geotiff import Raster, read_geotiff, read_grid
+
+from .cache import FeatureCache
+from .geometry import Elevation, backproject_map, intersect_terrain, open_elevation, solve_pnp
+from .matchers import Matcher, Matches, default_matcher, make_matcher
+from .matchers.base import to_uint8
+from .search import Window, layout_windows, search_area, window_shape
+
+
+@dataclass
+class LocalizeConfig:
+    """Pipeline settings; the defaults are the paper's (see shared/facts/loftr_geoloftr.md)."""
+
+    search_size_m: float = 1000.0  # side of the square search area around a prior
+    window_width_px: int = 1024  # map window width in map pixels; height follows the query aspect
+    window_overlap: float = 0.10
+    resize_long_side: int = 640  # query and windows are resized to this long side before matching
+    max_invalid_elevation: float = 0.10  # skip windows with at least this fraction of NaN elevation
+    max_shadow: float = 0.60  # skip windows with at least this fraction of shadow pixels
+    shadow_intensity: int = 5  # 8-bit intensity at or below which a pixel is shadow
+    top_k_per_window: int = 500
+    conf_threshold: float = 0.95  # global confidence threshold, lowered by conf_step ...
+    conf_step: float = 0.05
+    min_matches: int = 100  # ... until at least this many matches remain (or it reaches 0)
+    ransac_iterations: int = 1000
+    ransac_reproj_px: float = 1.5  # in query pixels
+    ransac_confidence: float = 0.999
+    min_inliers: int = 12
+    batch_size: int = 4  # map windows encoded and matched together (learned matchers)
+    per_pair: bool = False  # the paper's path, for benchmarks: each (query, window) pair through the whole
+    # matcher, the query side recomputed per window, nothing cached
+    min_query_px: int = 64  # smallest query side accepted
+    query_max_shadow: float = 0.95  # a query darker than this is "all shadow"
+    query_min_std: float = 2.0  # a query flatter than this (8-bit levels) is "featureless"
+
+
+# ------------------------------------------------------------------------------------- inputs
+
+
+def read_query(path: str | os.PathLike) -> np.ndarray:
+    """A grayscale query image as uint8 (8/16-bit PNG or TIFF, colour averaged)."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: no such query image")
+    img = cv2.imread(str(path), cv2.IMREAD_ANYDEPTH | cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise UserError(f"{path}: not a readable image (PNG or TIFF expected)")
+    return to_uint8(img)
+
+
+def camera_from_dict(d: dict, where: str) -> PinholeCamera:
+    """{"model": "pinhole", width, height, fx, fy, cx, cy}, a sidecar holding it under "camera", or K + size."""
+    if isinstance(d.get("camera"), dict):
+        d = d["camera"]
+    try:
+        if all(k in d for k in ("fx", "fy", "cx", "cy")):
+            if d.get("model", "pinhole") != "pinhole":
+                raise UserError(f"{where}: camera model {d['model']!r} is not supported; give a pinhole camera")
+            cam = PinholeCamera.from_dict(d)
+        elif "K" in d:
+            K = np.asarray(d["K"], dtype=np.float64).reshape(3, 3)
+            cam = PinholeCamera(int(d["width"]), int(d["height"]), K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+        else:
+            raise KeyError("fx")
+    except (KeyError, TypeError, ValueError):
+        raise UserError(f'{where}: no camera intrinsics; expected {{"model": "pinhole", "width", "height", '
+                        '"fx", "fy", "cx", "cy"}') from None
+    if not (cam.fx > 0 and cam.fy > 0 and cam.width > 0 and cam.height > 0):
+        raise UserError(f"{where}: focal lengths and image size must be positive")
+    return cam
+
+
+def load_camera(camera, query_path: str | os.PathLike | None) -> PinholeCamera:
+    """`camera` as a PinholeCamera, a dict, or a JSON path; None: QUERY.json beside the query image."""
+    if isinstance(camera, PinholeCamera):
+        return camera
+    if isinstance(camera, dict):
+        return camera_from_dict(camera, "camera")
+    if camera is None:
+        if query_path is None:
+            raise UserError("no camera given: pass camera=PinholeCamera(...) or a camera JSON")
+        camera = Path(query_path).with_suffix(".json")
+        if not camera.exists():
+            raise UserError(f"no camera: pass --camera CAM.json (there is no {camera.name} beside the query)")
+    camera = Path(camera)
+    if not camera.is_file():
+        raise UserError(f"{camera}: no such camera JSON")
+    try:
+        d = read_json(camera)
+    except ValueError as exc:
+        raise UserError(f"{camera}: not valid JSON ({exc})") from None
+    if not isinstance(d, dict):
+        raise UserError(f"{camera}: expected a JSON object with the camera intrinsics")
+    return camera_from_dict(d, str(camera))
+
+
+def prepare_query(image: np.ndarray, long_side: int, yaw_deg: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Rotate a query to north-up (by its yaw prior) and resize it to `long_side` (map windows: no yaw).
+
+    Returns the prepared image and the 3x3 affine from original to prepared pixel coordinates. A query
+    with heading `yaw` (image top towards azimuth yaw, compass) turns clockwise by yaw; the canvas grows
+    to hold the whole rotated image.
+    """
+    h, w = image.shape
+    A = np.eye(3)
+    img = image
+    if yaw_deg:
+        R = np.vstack([cv2.getRotationMatrix2D(((w - 1) / 2, (h - 1) / 2), -float(yaw_deg), 1.0), [0, 0, 1]])
+        corners = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1]], float) @ R.T
+        lo, hi = corners[:, :2].min(axis=0), corners[:, :2].max(axis=0)
+        R[:2, 2] -= lo
+        size = np.ceil(hi - lo).astype(int) + 1
+        img = cv2.warpAffine(image, R[:2], (int(size[0]), int(size[1])), flags=cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        A = R
+    s = long_side / max(img.shape)
+    if s != 1.0:
+        new = (max(8, int(round(img.shape[1] * s))), max(8, int(round(img.shape[0] * s))))
+        sx, sy = new[0] / img.shape[1], new[1] / img.shape[0]
+        img = cv2.resize(img, new, interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
+        # cv2.resize maps pixel centres: u' = (u + 0.5) s - 0.5
+        A = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]]) @ A
+    return img, A
+
+
+def _apply(A: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    return pts @ A[:2, :2].T + A[:2, 2]
+
+
+def depth_normalized(elevation: np.ndarray, z_top: float, size: tuple[int, int]) -> np.ndarray:
+    """Orthographic depth below `z_top`, resized to `size` (w, h), divided by its max; invalid -> 0."""
+    depth = np.float32(z_top) - elevation
+    depth = cv2.resize(depth, size, interpolation=cv2.INTER_LINEAR)
+    depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
+    peak = float(np.abs(depth).max())
+    return depth / peak if peak > 0 else depth
+
+
+def select_confident(conf: np.ndarray, start: float, step: float, min_count: int) -> tuple[np.ndarray, float]:
+    """Mask of conf >= t for the highest t in start, start - step, ... (down to 0) keeping >= min_count."""
+    t = start
+    while t > 1e-9 and np.count_nonzero(conf >= t) < min_count:
+        t -= step
+    t = max(t, 0.0)
+    return conf >= t, round(t, 6)
+
+
+# ------------------------------------------------------------------------------------ pipeline
+
+
+@dataclass
+class _WindowMatches:
+    window: Window
+    matches: Matches  # window keypoints in resized window pixels
+    pts_world: np.ndarray  # (N, 3)
+    uv_query: np.ndarray  # (N, 2) original query pixels
+    image: np.ndarray  # resized window image (for the picture)
+    scale: tuple[float, float]  # resized / map pixels
+
+
+def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | None = None, camera=None,
+             prior: tuple[float, ...] | None = None, prior_sigma: tuple[float, float] | None = None,
+             yaw_prior_deg: float | None = None, matcher: str | Matcher | None = None,
+             weights: str | os.PathLike | None = None, cache: str | os.PathLike | FeatureCache | None = None,
+             config: LocalizeConfig | None = None, out: str | os.PathLike | None = None,
+             viz: str | os.PathLike | None = None, progress: bool = False) -> dict:
+    """Localize one query image against a georeferenced map; returns the pose result (see module doc).
+
+    query: image path or array (then `camera` is required); map_path: grayscale GeoTIFF; dtm: elevation
+    GeoTIFF (else the map's `_depth.tif` + `z_top` of its json); camera: PinholeCamera, dict or JSON path
+    (default QUERY.json); prior: (x, y[, z]) map-CRS metres; prior_sigma: (sx, sy) metres, search the
+    3-sigma box; yaw_prior_deg: query heading (compass), the query is turned north-up before matching;
+    matcher: registry name or a Matcher (default: `default_matcher()`); weights: checkpoint for
+    loftr/geoloftr; cache: folder or FeatureCache for map-window features; out: write the result JSON;
+    viz: write a picture of the inlier matches.
+    """
+    cfg = config or LocalizeConfig()
+    t_start = time.perf_counter()
+    times: dict[str, float] = {}
+
+    # -- inputs (all checks before any work, so bad input fails fast with one line)
+    query_path = None if isinstance(query, np.ndarray) else Path(query)
+    image = to_uint8(query) if query_path is None else read_query(query_path)
+    cam = load_camera(camera, query_path)
+    if image.shape != (cam.height, cam.width):
+        raise UserError(f"the camera is {cam.width}x{cam.height} px but the query image is "
+                        f"{image.shape[1]}x{image.shape[0]}; pass the camera of this image")
+    if min(image.shape) < cfg.min_query_px:
+        raise UserError(f"the query is {image.shape[1]}x{image.shape[0]} px; it needs at least "
+                        f"{cfg.min_query_px} px on each side")
+    map_path = Path(map_path)
+    grid = read_grid(map_path)
+    if prior is not None and len(prior) not in (2, 3):
+        raise UserError(f"prior {prior}: expected X,Y or X,Y,Z in map-CRS metres")
+    area = search_area(grid, None if prior is None else prior[:2], cfg.search_size_m, prior_sigma)
+    shape = window_shape(cam.width, cam.height, cfg.window_width_px)
+    windows = layout_windows(grid, area, shape, cfg.window_overlap)
+    covered = _bounds_of(grid, windows)
+    elevation = open_elevation(map_path, grid, covered, dtm)
+    if isinstance(matcher, Matcher):
+        if weights is not None:
+            raise UserError("pass weights when naming the matcher, not with a Matcher instance")
+        m = matcher
+    else:
+        m = make_matcher(matcher or default_matcher(), None if weights is None else str(weights))
+    store = cache if isinstance(cache, FeatureCache) or cache is None else FeatureCache(cache)
+    if cfg.per_pair:
+        store = None
+    ns = None if store is None else store.namespace(map_path, m, cfg.resize_long_side, elevation)
+    times["load"] = time.perf_counter() - t_start
+
+    result = {
+        "query": None if query_path is None else str(query_path),
+        "map": str(map_path),
+        "elevation": elevation.source,
+        "camera": cam.to_dict(),
+        "prior": None if prior is None else [float(v) for v in prior],
+        "prior_sigma": None if prior_sigma is None else [float(v) for v in prior_sigma],
+        "yaw_prior_deg": None if yaw_prior_deg is None else float(yaw_prior_deg),
+        "matcher": m.name,
+        "weights": m.weights,
+        "crs": grid.crs.to_dict(),
+        "search_area_px": list(area),
+        "config": asdict(cfg),
+    }
+
+    def finish(reason: str | None = None, **fields) -> dict:
+        times["total"] = time.perf_counter() - t_start
+        # the answer first, then what it was computed from
+        head = {"status": "failed" if reason is not None else "ok"}
+        if reason is not None:
+            head["reason"] = reason
+        final = {**head, **fields, **result, "runtime_s": {k: round(v, 4) for k, v in times.items()},
+                 "process_peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)}
+        if out is not None:
+            write_json(out, final)
+        return final
+
+    # -- query side, once
+    t = time.perf_counter()
+    reason = _query_problem(image, cfg)
+    if reason:
+        return finish(reason, num_matches=0, num_inliers=0, windows=_counts(len(windows)))
+    prepared, A = prepare_query(image, cfg.resize_long_side, yaw_prior_deg)
+    qfeats = None if cfg.per_pair else m.encode_query(prepared)
+    A_inv = np.linalg.inv(A)
+    times["query"] = time.perf_counter() - t
+
+    # -- map windows: read, skip, encode (or take from the cache), match
+    found, counts = _match_windows(m, map_path, grid, windows, elevation, cfg, qfeats, prepared, A_inv, cam,
+                                   store, ns, times, progress)
+
+    # -- global confidence threshold, then PnP
+    t = time.perf_counter()
+    n_candidates = sum(len(f.matches) for f in found)
+    if n_candidates == 0:
+        return finish(_no_match_reason(counts), num_matches=0, num_inliers=0, windows=counts)
+    conf = np.concatenate([f.matches.conf for f in found])
+    keep, threshold = select_confident(conf, cfg.conf_threshold, cfg.conf_step, cfg.min_matches)
+    pts = np.concatenate([f.pts_world for f in found])[keep]
+    uv = np.concatenate([f.uv_query for f in found])[keep]
+    owner_all = np.concatenate([np.full(len(f.matches), i) for i, f in enumerate(found)])
+    owner = owner_all[keep]
+    pnp = solve_pnp(pts, uv, cam, cfg.ransac_iterations, cfg.ransac_reproj_px, cfg.ransac_confidence,
+                    cfg.min_inliers)
+    times["pnp"] = time.perf_counter() - t
+    inliers = pnp.inliers if pnp.inliers is not None else np.zeros(len(uv), bool)
+    used = []
+    for i, f in enumerate(found):
+        n_keep = int(np.count_nonzero(owner == i))
+        if n_keep:
+            used.append({**f.window.to_dict(), "num_matches": n_keep,
+                         "num_inliers": int(np.count_nonzero(inliers & (owner == i)))})
+    fields = {"num_matches": len(uv), "num_inliers": int(inliers.sum()), "num_candidates": n_candidates,
+              "conf_threshold_used": threshold, "windows": counts, "windows_used": used}
+    if viz is not None and len(used):
+        _draw(viz, image, cam, found, owner_all, keep, inliers, pnp, grid, elevation)
+    if not pnp.ok:
+        return finish(pnp.reason, **fields)
+    lat, lon = grid.crs.to_latlon(pnp.center_world[0], pnp.center_world[1])
+    return finish(None, center_world=[float(v) for v in pnp.center_world],
+                  R_world_from_cam=[[float(v) for v in row] for row in pnp.R_world_from_cam],
+                  lat=float(lat), lon=float(lon), reprojection_rms_px=round(pnp.rms_px, 4), **fields)
+
+
+def _counts(total: int) -> dict:
+    return {"total": total, "skipped_invalid_elevation": 0, "skipped_shadow": 0, "matched": 0}
+
+
+def _match_windows(m: Matcher, map_path: Path, grid: Grid, windows: list[Window], elevation: Elevation,
+                   cfg: LocalizeConfig, qfeats, prepared: np.ndarray, A_inv: np.ndarray, cam: PinholeCamera,
+                   store: FeatureCache | None, ns: str | None, times: dict, progress: bool):
+    """Every window in batches: read and skip, encode or take from the cache, match, back-project."""
+    counts = _counts(len(windows))
+    found: list[_WindowMatches] = []
+    times["map_windows"] = times["match"] = 0.0
+    with _progress(progress, len(windows), f"matching {m.name}") as advance:
+        for k in range(0, len(windows), cfg.batch_size):
+            t = time.perf_counter()
+            batch = []
+            for w in windows[k:k + cfg.batch_size]:
+                item = _read_window(map_path, grid, w, elevation, cfg, m.uses_depth)
+                if isinstance(item, str):
+                    counts[item] += 1
+                else:
+                    batch.append(item)
+            if cfg.per_pair:
+                times["map_windows"] += time.perf_counter() - t
+                t = time.perf_counter()
+                matches = [m.match(prepared, b["image"], b["depth"]) for b in batch]
+            else:
+                feats = [None if store is None else store.get(ns, b["window"]) for b in batch]
+                todo = [i for i, f in enumerate(feats) if f is None]
+                if todo:
+                    encoded = m.encode_windows([batch[i]["image"] for i in todo], [batch[i]["depth"] for i in todo])
+                    for i, f in zip(todo, encoded, strict=True):
+                        feats[i] = f
+                        if store is not None:
+                            store.put(ns, batch[i]["window"], f)
+                times["map_windows"] += time.perf_counter() - t
+                t = time.perf_counter()
+                matches = m.match_windows(qfeats, feats) if batch else []
+            for b, mt in zip(batch, matches, strict=True):
+                wm = _window_matches(mt.top(cfg.top_k_per_window), b, A_inv, cam)
+                if wm is not None:
+                    found.append(wm)
+            times["match"] += time.perf_counter() - t
+            advance(min(cfg.batch_size, len(windows) - k))
+    counts["matched"] = len(found)
+    return found, counts
+
+
+def _bounds_of(grid: Grid, windows: list[Window]) -> tuple[float, float, float, float]:
+    c0 = min(w.col0 for w in windows)
+    r0 = min(w.row0 for w in windows)
+    c1 = max(w.col0 + w.width for w in windows)
+    r1 = max(w.row0 + w.height for w in windows)
+    return grid.window(c0, r0, c1 - c0, r1 - r0).bounds
+
+
+def _query_problem(image: np.ndarray, cfg: LocalizeConfig) -> str | None:
+    shadow = float(np.mean(image <= cfg.shadow_intensity))
+    if shadow >= cfg.query_max_shadow:
+        return f"the query is all shadow ({100 * shadow:.0f}% of pixels at intensity <= {cfg.shadow_intensity})"
+    if float(image.std()) < cfg.query_min_std:
+        return f"the query is featureless (intensity std {image.std():.2f} < {cfg.query_min_std})"
+    return None
+
+
+def _no_match_reason(counts: dict) -> str:
+    if counts["matched"] == 0 and counts["skipped_invalid_elevation"] + counts["skipped_shadow"] == counts["total"]:
+        return (f"no usable map window: {counts['skipped_invalid_elevation']} of {counts['total']} skipped for "
+                f"invalid elevation, {counts['skipped_shadow']} for shadow")
+    return "no matches between the query and the map windows"
+
+
+def _read_window(map_path: Path, grid: Grid, w: Window, elevation: Elevation, cfg: LocalizeConfig,
+                 uses_depth: bool) -> dict | str:
+    """A window ready to encode, or the name of the counter it is skipped under."""
+    wgrid = w.grid(grid)
+    elev = elevation.window(wgrid)
+    if np.mean(~np.isfinite(elev)) >= cfg.max_invalid_elevation:
+        return "skipped_invalid_elevation"
+    img = to_uint8(read_geotiff(map_path, w.box).data)
+    if np.mean(img <= cfg.shadow_intensity) >= cfg.max_shadow:
+        return "skipped_shadow"
+    small, A = prepare_query(img, cfg.resize_long_side)  # the same resize as the query's
+    sx, sy = A[0, 0], A[1, 1]
+    depth = depth_normalized(elev, elevation.z_top, (small.shape[1], small.shape[0])) if uses_depth else None
+    return {"window": w, "grid": wgrid, "elevation": elev, "image": small, "depth": depth, "scale": (sx, sy)}
+
+
+def _window_matches(matches: Matches, b: dict, A_inv: np.ndarray, cam: PinholeCamera) -> _WindowMatches | None:
+    if len(matches) == 0:
+        return None
+    sx, sy = b["scale"]
+    local = np.stack([(matches.kpts_window[:, 0] + 0.5) / sx - 0.5, (matches.kpts_window[:, 1] + 0.5) / sy - 0.5], 1)
+    pts = backproject_map(b["grid"], b["elevation"], local)
+    uv = _apply(A_inv, matches.kpts_query)
+    ok = (np.isfinite(pts[:, 2]) & (uv[:, 0] >= -0.5) & (uv[:, 1] >= -0.5)
+          & (uv[:, 0] <= cam.width - 0.5) & (uv[:, 1] <= cam.height - 0.5))
+    if not ok.any():
+        return None
+    kept = Matches(matches.kpts_query[ok], matches.kpts_window[ok], matches.conf[ok])
+    return _WindowMatches(b["window"], kept, pts[ok], uv[ok], b["image"], (sx, sy))
+
+
+class _progress:
+    """A rich progress bar on stderr when `show`, else nothing."""
+
+    def __init__(self, show: bool, total: int, label: str):
+        self.show, self.total, self.label = show, total, label
+
+    def __enter__(self):
+        if not self.show:
+            return lambda n: None
+        from rich.console import Console
+        from rich.progress import Progress
+
+        self._bar = Progress(console=Console(stderr=True), transient=True)
+        self._bar.start()
+        task = self._bar.add_task(self.label, total=self.total)
+        return lambda n: self._bar.advance(task, n)
+
+    def __exit__(self, *exc):
+        if self.show:
+            self._bar.stop()
+        return False
+
+
+def _footprint(cam: PinholeCamera, R: np.ndarray, C: np.ndarray, ground_z: float, grid: Grid,
+               elevation: Elevation, window: Window) -> np.ndarray | None:
+    """The query's corners on the terrain, in pixels of `window` (None where the terrain is unknown)."""
+    corners = np.array([[0, 0], [cam.width - 1, 0], [cam.width - 1, cam.height - 1], [0, cam.height - 1]], float)
+    # a first guess on the plane z = ground_z tells which part of the terrain to read
+    rays = np.stack([(corners[:, 0] - cam.cx) / cam.fx, (corners[:, 1] - cam.cy) / cam.fy, np.ones(4)], 1) @ R.T
+    guess = C + ((ground_z - C[2]) / rays[:, 2])[:, None] * rays
+    c, r = grid.world_to_pixel(guess[:, 0], guess[:, 1])
+    pad = 0.5 * max(c.max() - c.min(), r.max() - r.min()) + 2
+    c0, r0 = max(0, int(c.min() - pad)), max(0, int(r.min() - pad))
+    c1, r1 = min(grid.width, int(c.max() + pad) + 1), min(grid.height, int(r.max() + pad) + 1)
+    if c1 <= c0 + 1 or r1 <= r0 + 1:
+        return None
+    g = grid.window(c0, r0, c1 - c0, r1 - r0)
+    ground = intersect_terrain(cam, R, C, corners, Raster(elevation.window(g), g))
+    if not np.isfinite(ground).all():
+        return None
+    col, row = grid.world_to_pixel(ground[:, 0], ground[:, 1])
+    return np.stack([col - window.col0, row - window.row0], 1)
+
+
+def _draw(path, image: np.ndarray, cam: PinholeCamera, found: list[_WindowMatches], owner_all: np.ndarray,
+          keep: np.ndarray, inliers: np.ndarray, pnp, grid: Grid, elevation: Elevation) -> None:
+    """Query (left) beside the window with most inliers (right): inliers green, other kept matches red,
+    and the query footprint on the window in yellow when a pose was found."""
+    owner = owner_all[keep]
+    best = int(np.argmax([np.count_nonzero(inliers & (owner == i)) + 1e-3 * np.count_nonzero(owner == i)
+                          for i in range(len(found))]))
+    f = found[best]
+    keep_f = keep[owner_all == best]
+    kq, kw, inl = f.uv_query[keep_f], f.matches.kpts_window[keep_f], inliers[owner == best]
+    left = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    right = cv2.cvtColor(f.image, cv2.COLOR_GRAY2BGR)
+    h = max(left.shape[0], right.shape[0])
+    canvas = np.zeros((h, left.shape[1] + right.shape[1], 3), np.uint8)
+    canvas[:left.shape[0], :left.shape[1]] = left
+    canvas[:right.shape[0], left.shape[1]:] = right
+    off = np.array([left.shape[1], 0])
+    for (p, q, good) in sorted(zip(kq, kw, inl, strict=True), key=lambda r: r[2]):
+        color = (0, 200, 0) if good else (0, 0, 220)
+        cv2.line(canvas, tuple(np.round(p).astype(int)), tuple(np.round(q + off).astype(int)), color, 1, cv2.LINE_AA)
+    if pnp.ok:
+        ground_z = float(np.median(f.pts_world[keep_f][inl, 2])) if inl.any() else float(np.median(f.pts_world[:, 2]))
+        poly = _footprint(cam, pnp.R_world_from_cam, pnp.center_world, ground_z, grid, elevation, f.window)
+        if poly is not None:
+            sx, sy = f.scale
+            poly = np.stack([(poly[:, 0] + 0.5) * sx - 0.5, (poly[:, 1] + 0.5) * sy - 0.5], 1) + off
+            cv2.polylines(canvas, [np.round(poly).astype(np.int32)], True, (0, 220, 220), 2, cv2.LINE_AA)
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(str(tmp), canvas):
+            raise UserError(f"{path}: cannot write the picture (use a .png or .jpg name)")

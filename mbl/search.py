@@ -1,0 +1,93 @@
+"""The search area on the map and its tiling into overlapping map windows."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from martian_cli.errors import UserError
+from martian_cli.frames import Grid
+
+
+@dataclass(frozen=True)
+class Window:
+    """A map window in map pixels: columns col0..col0+width, rows row0..row0+height (half-open)."""
+
+    col0: int
+    row0: int
+    width: int
+    height: int
+
+    def grid(self, map_grid: Grid) -> Grid:
+        return map_grid.window(self.col0, self.row0, self.width, self.height)
+
+    @property
+    def box(self) -> tuple[int, int, int, int]:
+        return (self.col0, self.row0, self.width, self.height)
+
+    def to_dict(self) -> dict:
+        return {"col0": self.col0, "row0": self.row0, "width": self.width, "height": self.height}
+
+
+def search_area(grid: Grid, prior_xy: tuple[float, float] | None = None, search_size_m: float = 1000.0,
+                prior_sigma_m: tuple[float, float] | None = None) -> tuple[int, int, int, int]:
+    """Pixel box (col0, row0, col1, row1), half-open, clipped to the map.
+
+    The whole map without a prior; else a square of `search_size_m` around the prior, or the 3-sigma box
+    of `prior_sigma_m` (sx, sy) when given.
+    """
+    if prior_xy is None:
+        return (0, 0, grid.width, grid.height)
+    x, y = (float(v) for v in prior_xy)
+    xmin, ymin, xmax, ymax = grid.bounds
+    if not (xmin <= x <= xmax and ymin <= y <= ymax):
+        raise UserError(f"prior ({x:.1f}, {y:.1f}) lies outside the map (x {xmin:.1f}..{xmax:.1f}, "
+                        f"y {ymin:.1f}..{ymax:.1f} m); give it in the map's CRS metres")
+    if prior_sigma_m is not None:
+        sx, sy = (float(v) for v in prior_sigma_m)
+        if not (sx > 0 and sy > 0):
+            raise UserError(f"--prior-sigma {sx},{sy}: both sigmas must be positive metres")
+        hx, hy = 3.0 * sx, 3.0 * sy
+    else:
+        if not search_size_m > 0:
+            raise UserError(f"--search-size {search_size_m}: must be positive metres")
+        hx = hy = 0.5 * float(search_size_m)
+    c0, r0 = grid.world_to_pixel(x - hx, y + hy)
+    c1, r1 = grid.world_to_pixel(x + hx, y - hy)
+    # world_to_pixel gives pixel centres: the box edges lie half a pixel outside them
+    c0, r0 = max(0, int(math.floor(c0 + 0.5))), max(0, int(math.floor(r0 + 0.5)))
+    c1, r1 = min(grid.width, int(math.ceil(c1 + 0.5))), min(grid.height, int(math.ceil(r1 + 0.5)))
+    return (c0, r0, max(c1, c0 + 1), max(r1, r0 + 1))
+
+
+def window_shape(query_width: int, query_height: int, width_px: int = 1024) -> tuple[int, int]:
+    """Map window (width, height) in map pixels: `width_px` wide, the query's aspect."""
+    return width_px, max(1, int(round(width_px * query_height / query_width)))
+
+
+def _starts(a0: int, a1: int, length: int, size: int, overlap: float) -> list[int]:
+    """Window starts covering [a0, a1) with at least `overlap` between neighbours, inside [0, length)."""
+    span = a1 - a0
+    if span <= size:  # grow the span to one window around its centre, kept inside the map
+        start = int(round(0.5 * (a0 + a1 - size)))
+        return [min(max(0, start), length - size)]
+    n = math.ceil((span - size) / (size * (1.0 - overlap))) + 1
+    return sorted({int(round(s)) for s in np.linspace(a0, a1 - size, n)})
+
+
+def layout_windows(grid: Grid, area: tuple[int, int, int, int], shape: tuple[int, int],
+                   overlap: float = 0.10) -> list[Window]:
+    """Windows of `shape` (width, height) map pixels tiling `area` with `overlap`.
+
+    A map smaller than one window shrinks the window, keeping its aspect.
+    """
+    if not 0.0 <= overlap < 1.0:
+        raise UserError(f"window overlap {overlap} must be in [0, 1)")
+    w, h = shape
+    s = min(1.0, grid.width / w, grid.height / h)
+    w, h = max(1, int(w * s)), max(1, int(h * s))
+    c0, r0, c1, r1 = area
+    return [Window(c, r, w, h) for r in _starts(r0, r1, grid.height, h, overlap)
+            for c in _starts(c0, c1, grid.width, w, overlap)]

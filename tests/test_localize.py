@@ -1,0 +1,314 @@
+"""`mbl.localize` and `mars-mbl localize` on a synthetic site: accuracy, outputs, failures, bad input.
+
+The query is made without Blender: rays of a pinhole camera are cast onto the site's true surface and
+the true albedo is read where they land. The localizer sees only the products (ortho + product DTM).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from types import SimpleNamespace
+
+import cv2
+import numpy as np
+import pytest
+import tifffile
+from typer.testing import CliRunner
+
+from martian_cli.errors import UserError
+from martian_cli.fileio import write_json
+from martian_cli.frames import MARTIAN_CAMERA, Grid, MarsCRS, rotation_from_ypr
+from martian_cli.geotiff import read_grid, write_geotiff
+from martian_cli.site import resample_to, sample_bilinear
+from martian_cli.synth import ORTHO_DN_PER_ALBEDO
+from mbl.cache import FeatureCache
+from mbl.cli import app
+from mbl.geometry import intersect_terrain
+from mbl.localize import LocalizeConfig, camera_from_dict, localize, prepare_query, select_confident
+from mbl.matchers import make_matcher
+from mbl.search import Window
+
+runner = CliRunner()
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """One intra-op thread: on the shared test machine two threads spin against other jobs, several times slower."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def rotation_error_deg(Ra, Rb) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(np.asarray(Ra).T @ Rb) - 1) / 2, -1, 1))))
+
+
+def render_query(site, cam, R, C) -> np.ndarray:
+    """A nadir-ish view of the site's truth: ray-cast the surface, read the albedo as ortho DN."""
+    surface, albedo = site.read("truth_surface"), site.read("truth_albedo")
+    u, v = np.meshgrid(np.arange(cam.width), np.arange(cam.height))
+    pts = intersect_terrain(cam, R, C, np.stack([u.ravel(), v.ravel()], 1), surface)
+    col, row = albedo.grid.world_to_pixel(pts[:, 0], pts[:, 1])
+    maps = [np.nan_to_num(a, nan=-10.0).reshape(cam.height, cam.width).astype(np.float32) for a in (col, row)]
+    img = cv2.remap(albedo.data.astype(np.float32), maps[0], maps[1], cv2.INTER_LINEAR, borderValue=0.0)
+    return np.clip(np.round(img * ORTHO_DN_PER_ALBEDO), 0, 255).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def scene(tiny_site, tmp_path_factory):
+    """The shared 128 m synthetic site and a query 40 m above it, heading 20 deg, slightly tilted."""
+    folder = tmp_path_factory.mktemp("loc")
+    site = tiny_site
+    cam = MARTIAN_CAMERA
+    gx, gy = read_grid(site.path("ortho")).center
+    x, y = gx + 3.0, gy + 2.0
+    C = np.array([x, y, float(sample_bilinear(site.read("truth_surface"), x, y)) + 40.0])
+    R = rotation_from_ypr(20.0, 4.0, -3.0)
+    query = folder / "q.png"
+    cv2.imwrite(str(query), render_query(site, cam, R, C))
+    # the renderer's sidecar shape: the camera block beside the pose
+    write_json(folder / "q.json", {"camera": cam.to_dict(), "R_world_from_cam": R.tolist(),
+                                   "center_world": C.tolist()})
+    return SimpleNamespace(folder=folder, site=site, query=query, map=site.path("ortho"), dtm=site.path("dtm"),
+                           cam=cam, R=R, C=C, prior=f"{x + 20.0},{y - 15.0}")
+
+
+def assert_localized(result, scene, tol_m=2.0, tol_deg=1.0):
+    assert result["status"] == "ok", result.get("reason")
+    assert np.linalg.norm(np.array(result["center_world"]) - scene.C) < tol_m
+    assert rotation_error_deg(result["R_world_from_cam"], scene.R) < tol_deg
+
+
+def test_sift_localizes_a_synthetic_query(scene):
+    r = localize(scene.query, scene.map, dtm=scene.dtm, matcher="sift")
+    assert_localized(r, scene)
+    assert r["matcher"] == "sift" and r["weights"] is None
+    assert r["num_inliers"] >= 12 and r["num_matches"] >= r["num_inliers"] and r["reprojection_rms_px"] < 1.5
+    lat, lon = MarsCRS.from_dict(r["crs"]).to_latlon(*r["center_world"][:2])
+    assert (r["lat"], r["lon"]) == pytest.approx((float(lat), float(lon)))
+    assert abs(r["lat"] - 18.4) < 0.01 and abs(r["lon"] - 77.45) < 0.01  # the site's centre
+    assert r["windows"]["matched"] >= 1 and r["windows_used"]
+    assert set(r["runtime_s"]) >= {"load", "query", "map_windows", "match", "pnp", "total"}
+
+
+@pytest.mark.parametrize("yaw", [20.0, -135.0, 90.0])
+def test_yaw_prior_turns_the_query_north_up(yaw):
+    """Seen by a nadir camera of heading `yaw`, north points straight up in the prepared query."""
+    cam, R, C = MARTIAN_CAMERA, rotation_from_ypr(yaw), np.array([0.0, 0.0, 50.0])
+    uv, _ = cam.project(R, C, np.array([[3.0, -2.0, 0.0], [3.0, 8.0, 0.0]]))  # a point and one 10 m north
+    img, A = prepare_query(np.zeros((cam.height, cam.width), np.uint8), 640, yaw_deg=yaw)
+    d = np.diff(uv @ A[:2, :2].T + A[:2, 2], axis=0)[0]
+    assert d[1] < 0 and abs(np.degrees(np.arctan2(d[0], -d[1]))) < 0.1
+    assert max(img.shape) == 640
+    corners = np.array([[0, 0], [639, 0], [0, 479], [639, 479]], float) @ A[:2, :2].T + A[:2, 2]
+    assert (corners >= -0.5).all() and (corners[:, 0] <= img.shape[1] - 0.5).all()  # nothing cut off
+    assert (corners[:, 1] <= img.shape[0] - 0.5).all()
+
+
+def test_cli_writes_pose_picture_and_cache_and_reuses_it(scene, tmp_path):
+    out, viz, cache = tmp_path / "pose.json", tmp_path / "m.png", tmp_path / "cache"
+    args = ["localize", str(scene.query), "--map", str(scene.map), "--dtm", str(scene.dtm), "--matcher", "sift",
+            "--prior", scene.prior, "--search-size", "200", "--yaw-prior", "20", "--out", str(out),
+            "--viz", str(viz), "--cache", str(cache)]
+    first = runner.invoke(app, args)
+    assert first.exit_code == 0, first.output
+    pose = json.loads(out.read_text())
+    assert_localized(pose, scene)
+    assert pose["yaw_prior_deg"] == 20.0 and pose["prior"] == [float(v) for v in scene.prior.split(",")]
+    assert cv2.imread(str(viz)).shape[1] > 640
+    assert list(cache.glob("*/*.npz")) and list(cache.glob("*/key.json"))
+    second = runner.invoke(app, args)
+    assert second.exit_code == 0, second.output
+    again = json.loads(out.read_text())
+    assert again["center_world"] == pose["center_world"]  # cached window features: the same answer
+
+
+def test_map_depth_sibling_gives_the_elevation(scene, tmp_path):
+    """A rendered map's layout: maps/NAME.tif, NAME_depth.tif (z_top - DTM) and NAME.json with z_top."""
+    ortho = scene.site.ortho()
+    z_top = float(np.ceil(np.nanmax(scene.site.dtm().data) + 1.0))
+    write_geotiff(tmp_path / "m.tif", ortho.data, ortho.grid)
+    write_geotiff(tmp_path / "m_depth.tif", z_top - resample_to(scene.site.dtm(), ortho.grid), ortho.grid)
+    write_json(tmp_path / "m.json", {"z_top": z_top})
+    r = localize(scene.query, tmp_path / "m.tif", matcher="sift")
+    assert r["elevation"].startswith("depth:")
+    assert_localized(r, scene)
+
+
+@pytest.mark.parametrize("value, reason", [(0, "all shadow"), (128, "featureless")])
+def test_blank_query_fails_with_a_reason(scene, tmp_path, value, reason):
+    q = tmp_path / "black.png"
+    cv2.imwrite(str(q), np.full((480, 640), value, np.uint8))
+    out = tmp_path / "pose.json"
+    res = runner.invoke(app, ["localize", str(q), "--map", str(scene.map), "--dtm", str(scene.dtm),
+                              "--camera", str(scene.folder / "q.json"), "--matcher", "sift", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    pose = json.loads(out.read_text())
+    assert pose["status"] == "failed" and reason in pose["reason"] and "center_world" not in pose
+
+
+def test_windows_without_elevation_are_skipped(scene, tmp_path):
+    g = read_grid(scene.dtm)
+    holes = write_geotiff(tmp_path / "holes.tif", np.full(g.shape, np.nan, np.float32), g)
+    r = localize(scene.query, scene.map, dtm=holes, matcher="sift")
+    assert r["status"] == "failed" and "no usable map window" in r["reason"]
+    assert r["windows"]["skipped_invalid_elevation"] == r["windows"]["total"] >= 1
+
+
+def test_shadowed_windows_are_skipped(scene, tmp_path):
+    ortho = scene.site.ortho()
+    dark = write_geotiff(tmp_path / "dark.tif", np.full(ortho.data.shape, 3, np.uint8), ortho.grid)
+    r = localize(scene.query, dark, dtm=scene.dtm, matcher="sift")
+    assert r["status"] == "failed" and r["windows"]["skipped_shadow"] == r["windows"]["total"]
+
+
+def test_learned_matcher_cached_batched_path_equals_the_per_pair_path(scene, tmp_path):
+    """The speed-ups (query once, windows batched, map side cached) change no match."""
+    from test_matchers import tiny_checkpoint
+
+    m = make_matcher("geoloftr", weights=str(tiny_checkpoint(tmp_path / "g.pt", "geoloftr")))
+    small = {"resize_long_side": 160}  # small images: a random tiny model, quickly
+    cache = FeatureCache(tmp_path / "cache")
+    runs = [localize(scene.query, scene.map, dtm=scene.dtm, matcher=m, config=LocalizeConfig(per_pair=True, **small)),
+            localize(scene.query, scene.map, dtm=scene.dtm, matcher=m, cache=cache, config=LocalizeConfig(**small)),
+            localize(scene.query, scene.map, dtm=scene.dtm, matcher=m, cache=cache, config=LocalizeConfig(**small))]
+    assert cache.hits == runs[0]["windows"]["total"] >= 2  # the third run read every window from the cache
+    assert runs[0]["num_candidates"] > 0
+    for r in runs[1:]:
+        for key in ("status", "num_candidates", "num_matches", "num_inliers", "windows_used", "conf_threshold_used"):
+            assert r[key] == runs[0][key], key
+    assert runs[0]["matcher"] == "geoloftr" and runs[0]["weights"] == str(tmp_path / "g.pt")
+
+
+@pytest.mark.slow
+def test_a_blender_render_is_localized_within_2m(tiny_site, tmp_path):
+    """End to end on real renders: a Cycles map (its _depth.tif and json give the elevation) and a
+    Cycles query under the same sun, localized by the default pipeline with SIFT."""
+    from martian_cli.blender import RenderSettings
+    from martian_cli.frames import PinholeCamera
+    from martian_cli.render import MapRequest, ObservationRequest, render
+
+    cx, cy = read_grid(tiny_site.path("ortho")).center
+    cam = PinholeCamera.from_lens(320, 240, 32.0, 80.0)  # the MARTIAN field of view at half the pixels
+    render(tmp_path, site=tiny_site.folder, sun={"el": 40.0, "az": 135.0}, settings=RenderSettings(samples=4),
+           map_request=MapRequest(name="m", region=(cx - 48.0, cy - 48.0, cx + 48.0, cy + 48.0)),
+           observation=ObservationRequest(id="q", altitude_agl=25.0, yaw=10.0, camera=cam), show_progress=False)
+    truth = json.loads((tmp_path / "queries" / "q.json").read_text())
+    r = localize(tmp_path / "queries" / "q.png", tmp_path / "maps" / "m.tif", matcher="sift")
+    assert r["status"] == "ok", r.get("reason")
+    assert r["elevation"].startswith("depth:")
+    assert np.linalg.norm(np.array(r["center_world"]) - truth["center_world"]) < 2.0
+
+
+# ------------------------------------------------------------------------------------ bad input
+
+
+def _bad_inputs(scene, tmp):
+    """name -> (CLI arguments after `localize`, text the one-line error must contain)."""
+    q, m, d, cam = str(scene.query), str(scene.map), str(scene.dtm), str(scene.folder / "q.json")
+    (tmp / "text.png").write_text("not an image")
+    tifffile.imwrite(tmp / "plain.tif", np.zeros((64, 64), np.uint8))
+    write_json(tmp / "nointr.json", {"model": "pinhole", "width": 640})
+    write_json(tmp / "wrong_size.json", {**scene.cam.to_dict(), "width": 320})
+    g = read_grid(scene.dtm)
+    write_geotiff(tmp / "crs.tif", np.zeros(g.shape, np.float32),
+                  Grid(g.x0, g.y0, g.res, g.width, g.height, MarsCRS(lat_ts_deg=-30.0)))
+    write_geotiff(tmp / "far.tif", np.zeros((20, 20), np.float32), Grid(g.x0 + 5000, g.y0, 1.0, 20, 20, g.crs))
+    cv2.imwrite(str(tmp / "small.png"), np.full((48, 48), 100, np.uint8))
+    cv2.imwrite(str(tmp / "alone.png"), cv2.imread(q))  # no alone.json beside it
+    write_json(tmp / "small.json", {"model": "pinhole", "width": 48, "height": 48, "fx": 20, "fy": 20,
+                                    "cx": 23.5, "cy": 23.5})
+    return {
+        "missing query": ([str(tmp / "nope.png"), "--map", m, "--dtm", d], "no such query image"),
+        "unreadable query": ([str(tmp / "text.png"), "--map", m, "--dtm", d, "--camera", cam], "not a readable image"),
+        "missing map": ([q, "--map", str(tmp / "nope.tif"), "--dtm", d], "no such file"),
+        "no georeferencing": ([q, "--map", str(tmp / "plain.tif"), "--dtm", d], "no georeferencing"),
+        "no camera": ([str(tmp / "alone.png"), "--map", m, "--dtm", d], "pass --camera"),
+        "no intrinsics": ([q, "--map", m, "--dtm", d, "--camera", str(tmp / "nointr.json")], "no camera intrinsics"),
+        "camera size": ([q, "--map", m, "--dtm", d, "--camera", str(tmp / "wrong_size.json")], "the camera is 320x480"),
+        "dtm crs": ([q, "--map", m, "--dtm", str(tmp / "crs.tif")], "another CRS"),
+        "dtm coverage": ([q, "--map", m, "--dtm", str(tmp / "far.tif")], "does not cover"),
+        "small query": ([str(tmp / "small.png"), "--map", m, "--dtm", d], "at least 64 px"),
+        "prior outside": ([q, "--map", m, "--dtm", d, "--prior", "1e6,0"], "outside the map"),
+        "prior syntax": ([q, "--map", m, "--dtm", d, "--prior", "1,2,3,4"], "expected 2 or 3"),
+        "no elevation": ([q, "--map", m], "pass --dtm"),
+        "unknown matcher": ([q, "--map", m, "--dtm", d, "--matcher", "orb"], "unknown matcher"),
+    }
+
+
+BAD = ["missing query", "unreadable query", "missing map", "no georeferencing", "no camera", "no intrinsics",
+       "camera size", "dtm crs", "dtm coverage", "small query", "prior outside", "prior syntax", "no elevation",
+       "unknown matcher"]
+
+
+@pytest.mark.parametrize("case", BAD)
+def test_bad_input_is_one_line_and_exit_2(scene, tmp_path, case):
+    args, text = _bad_inputs(scene, tmp_path)[case]
+    out = tmp_path / "pose.json"
+    res = runner.invoke(app, ["localize", *args, "--out", str(out)])
+    assert res.exit_code == 2, res.output
+    message = res.output.strip()
+    assert "\n" not in message and "Traceback" not in message
+    assert message.startswith("error:") and text in message, message
+    assert not out.exists()  # nothing half-written
+
+
+# ---------------------------------------------------------------------------------- small parts
+
+
+def test_confidence_threshold_relaxes_until_enough_matches():
+    conf = np.r_[np.full(30, 0.97), np.full(50, 0.91), np.full(100, 0.5)]
+    keep, t = select_confident(conf, 0.95, 0.05, 100)
+    assert t == 0.5 and keep.sum() == 180
+    keep, t = select_confident(conf, 0.95, 0.05, 20)
+    assert t == 0.95 and keep.sum() == 30
+    keep, t = select_confident(np.full(10, 0.01), 0.95, 0.05, 100)
+    assert t == 0.0 and keep.all()  # never enough: keep everything
+
+
+def test_camera_json_forms():
+    cam = MARTIAN_CAMERA.to_dict()
+    assert camera_from_dict(cam, "x") == MARTIAN_CAMERA
+    assert camera_from_dict({"camera": cam, "sun": {}}, "x") == MARTIAN_CAMERA
+    k = {"K": MARTIAN_CAMERA.K.tolist(), "width": 640, "height": 480}
+    assert camera_from_dict(k, "x") == MARTIAN_CAMERA
+    with pytest.raises(UserError, match="not supported"):
+        camera_from_dict({**cam, "model": "fisheye"}, "x")
+
+
+def test_feature_cache_keys_on_map_file_and_matcher(tmp_path):
+    grid = Grid(0.0, 0.0, 0.25, 64, 64)
+    path = write_geotiff(tmp_path / "m.tif", np.zeros((64, 64), np.uint8), grid)
+    sift = make_matcher("sift")
+    cache = FeatureCache(tmp_path / "c")
+    ns = cache.namespace(path, sift, 640)
+    w = Window(0, 0, 32, 24)
+    feats = {"kpts": np.arange(6, dtype=np.float32).reshape(3, 2), "desc": np.ones((3, 128), np.float32)}
+    assert cache.get(ns, w) is None
+    cache.put(ns, w, feats)
+    fresh = FeatureCache(tmp_path / "c")  # another process: from disk
+    got = fresh.get(ns, w)
+    assert got is not None and all(np.array_equal(got[k], feats[k]) for k in feats)
+    assert fresh.namespace(path, sift, 512) != ns  # another resize: other features
+    st = os.stat(path)
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))  # the map changed
+    assert fresh.namespace(path, sift, 640) != ns
+
+
+def test_feature_cache_memory_is_bounded():
+    cache = FeatureCache(None, memory_bytes=3000)
+    for i in range(5):
+        cache.put("ns", Window(i, 0, 8, 8), {"a": np.zeros(250, np.float32)})  # 1000 bytes each
+    assert cache.get("ns", Window(0, 0, 8, 8)) is None and cache.get("ns", Window(4, 0, 8, 8)) is not None
+
+
+def test_python_api_is_exported():
+    import mbl
+
+    assert callable(mbl.localize) and Path(mbl.__file__).parent.name == "mbl"
+    assert LocalizeConfig().window_width_px == 1024 and LocalizeConfig().min_matches == 100
