@@ -1,11 +1,51 @@
-"""`mars-mbl train` (issue #5): not built yet."""
+"""`mars-mbl train`: train Geo-LoFTR or LoFTR on a triplets folder (one process, or under torchrun)."""
+
+from __future__ import annotations
+
+from pathlib import Path
 
 import typer
 
-from .common import not_built
+from .common import out, user_errors
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("train", help="Not built yet (issue #5).", context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
-    def _cmd(ctx: typer.Context):
-        not_built("train", 5)
+    @app.command("train")
+    @user_errors
+    def train_cmd(
+        triplets: Path = typer.Option(..., "--triplets", help="Triplets folder made by `mars-mbl make-triplets`."),
+        out_dir: Path = typer.Option(..., "--out", help="Run folder: last.pt, best.pt, metrics.csv (e.g. runs/NAME)."),
+        model: str = typer.Option("geoloftr", "--model", help="geoloftr or loftr."),
+        config: str = typer.Option("compact", "--config", help="Model size: compact (CPU), full (the paper's), tiny (tests)."),
+        init: Path = typer.Option(None, "--init", help="Start from a checkpoint: public LoFTR (.ckpt), public Geo-LoFTR, or ours."),
+        steps: int = typer.Option(2000, "--steps", help="Optimizer steps in total."),
+        batch: int = typer.Option(4, "--batch", help="Triplets per step (per process under torchrun)."),
+        lr: float = typer.Option(2e-4, "--lr", help="Peak learning rate (per step, unitless)."),
+        warmup: int = typer.Option(None, "--warmup", help="Linear warm-up in steps (default: min(1875, steps/20))."),
+        decay: str = typer.Option("cosine", "--decay", help="After warm-up: cosine (to 0) or step (x0.5 at 8,12,16,20,24/30 of the run)."),
+        val_every: int = typer.Option(250, "--val-every", help="Steps between validations."),
+        ckpt_every: int = typer.Option(250, "--ckpt-every", help="Steps between checkpoints."),
+        val_fraction: float = typer.Option(None, "--val-fraction", help="Hold out this fraction of queries (0-1) (default: the split make-triplets wrote)."),
+        val_max: int = typer.Option(200, "--val-max", help="Validate on at most this many held-out triplets."),
+        augment: bool = typer.Option(True, "--augment/--no-augment", help="Photometric augmentation (brightness, contrast, gamma, noise)."),
+        seed: int = typer.Option(0, "--seed", help="Seed of weights, data order and augmentation."),
+        workers: int = typer.Option(0, "--workers", help="Data loader processes (0: load in the training process)."),
+        resume: bool = typer.Option(False, "--resume", help="Continue the run in --out at its last checkpoint, with its saved settings."),
+        stop_at: int = typer.Option(None, "--stop-at", help="Stop after this step, checkpointed (continue later with --resume)."),
+    ):
+        """Train on MARTIAN triplets; validation precision at 1/3 px every --val-every steps. Multi-process:
+        torchrun --nproc_per_node=N -m mbl.cli train ..."""
+        from geoloftr.train import TrainConfig, train
+
+        result = train(TrainConfig(
+            triplets=str(triplets), out=str(out_dir), model=model, config=config,
+            init=None if init is None else str(init), steps=steps, batch=batch, lr=lr, warmup=warmup,
+            decay=decay, val_every=val_every, ckpt_every=ckpt_every, val_fraction=val_fraction,
+            val_max=val_max, augment=augment, seed=seed, workers=workers, resume=resume, stop_at=stop_at,
+        ))
+        if result["rank"] != 0:  # under torchrun only rank 0 reports
+            return
+        state = "stopped" if result["stopped"] else "finished"
+        p3 = result["best_precision_3px"]
+        out.print(f"{state} at step {result['step']}: {result['last']}; best {result['best']} "
+                  f"(val precision@3px {p3:.3f}); {result['s_per_step'] or 0:.2f} s/step")

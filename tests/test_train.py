@@ -1,0 +1,288 @@
+"""`mars-mbl train` and geoloftr.train on tiny triplets made by the real writer from a synthetic renders folder.
+
+The renders folder holds one map of a textured flat plane (orthographic, exact depth) and nadir-ish
+perspective queries rendered from it by ray casting: no Blender, exact ground truth. make_triplets
+turns it into a triplets folder exactly as for MARTIAN renders.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader
+from typer.testing import CliRunner
+
+from geoloftr.augment import augment, seed_for
+from geoloftr.checkpoints import load_model, read_checkpoint, save_checkpoint
+from geoloftr.config import get_config
+from geoloftr.model import build_model, coarse_cell_pixels
+from geoloftr.train import TrainConfig, evaluate, lr_factor, train
+from geoloftr.triplets import TripletDataset, make_triplets, split_of
+from geoloftr.warp import warp_query_to_window
+from martian_cli.errors import UserError
+from martian_cli.fileio import write_json
+from martian_cli.frames import Grid, PinholeCamera, rotation_from_ypr
+from martian_cli.geotiff import write_geotiff
+from mbl.cli import app
+
+SIZE = 64  # triplet side, pixels
+RES = 0.5  # map metres per pixel
+Z_TOP, GROUND = 40.0, 10.0  # map camera height and the plane's elevation, metres
+QUERIES = [f"q{k:03d}" for k in range(12)]
+VAL_FRACTION = 0.1  # holds out q002, q004, q005
+
+
+def _texture(rng, size: int) -> np.ndarray:
+    tex = np.zeros((size, size), np.float32)
+    for sigma in (1.0, 3.0, 8.0):
+        tex += cv2.GaussianBlur(rng.standard_normal((size, size)).astype(np.float32), (0, 0), sigma) * sigma
+    return (tex - tex.min()) / (tex.max() - tex.min())
+
+
+def write_renders(folder: Path, seed: int = 0) -> None:
+    """A renders folder (maps/, queries/) of a flat textured plane, as `mars-mbl render dataset` lays it out."""
+    rng = np.random.default_rng(seed)
+    n = 192
+    grid = Grid(x0=0.0, y0=n * RES, res=RES, width=n, height=n)
+    tex = _texture(rng, n)
+    (folder / "maps").mkdir(parents=True)
+    write_geotiff(folder / "maps/m0.tif", (tex * 255).round().astype(np.uint8), grid)
+    for suffix in ("_depth", "_truth_depth"):
+        write_geotiff(folder / f"maps/m0{suffix}.tif", np.full((n, n), Z_TOP - GROUND, np.float32), grid)
+    write_json(folder / "maps/m0.json", {"sun": {"elevation_deg": 60.0, "azimuth_deg": 90.0}, "z_top": Z_TOP})
+    cam = PinholeCamera(SIZE, SIZE, 60.0, 60.0, SIZE / 2 - 0.5, SIZE / 2 - 0.5)
+    (folder / "queries").mkdir()
+    for qid in QUERIES:
+        alt = rng.uniform(25, 35)
+        R = rotation_from_ypr(rng.uniform(-40, 40), rng.uniform(0, 8))
+        C = np.array([rng.uniform(40, 56), rng.uniform(40, 56), GROUND + alt])
+        u, v = np.meshgrid(np.arange(SIZE), np.arange(SIZE))
+        rays = np.stack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, np.ones(u.shape)], -1)
+        world = rays @ R.T
+        depth = (GROUND - C[2]) / world[..., 2]  # ray parameter = depth along the optical axis
+        pts = C + world * depth[..., None]
+        col, row = grid.world_to_pixel(pts[..., 0], pts[..., 1])
+        img = cv2.remap(tex, col.astype(np.float32), row.astype(np.float32), cv2.INTER_LINEAR)
+        cv2.imwrite(str(folder / f"queries/{qid}.png"), (img * 255).round().astype(np.uint8))
+        np.savez(folder / f"queries/{qid}_depth.npz", depth=depth.astype(np.float32))
+        write_json(folder / f"queries/{qid}.json", {
+            "camera": cam.to_dict(), "R_world_from_cam": R.tolist(), "center_world": C.tolist(),
+            "sun": {"elevation_deg": 40.0, "azimuth_deg": 180.0}})
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Tiny models on a shared 2-core machine: one thread avoids contention that makes each op 10x slower."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def triplets(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("train")
+    write_renders(root / "renders")
+    make_triplets(root / "renders", root / "triplets", size=(SIZE, SIZE), windows_per_query=2, min_overlap=0.5,
+                  altitude_range=(25.0, 35.0), val_fraction=VAL_FRACTION, progress=False)
+    return root / "triplets"
+
+
+def tiny_run(triplets: Path, out: Path, **kw) -> TrainConfig:
+    settings = dict(triplets=str(triplets), out=str(out), config="tiny", steps=8, batch=2, lr=2e-3, warmup=2,
+                    val_every=4, ckpt_every=2, progress=False)
+    return TrainConfig(**(settings | kw))
+
+
+def losses_of(run: Path) -> dict[int, str]:
+    with open(run / "metrics.csv", newline="") as f:
+        return {int(r["step"]): r["loss"] for r in csv.DictReader(f)}
+
+
+def test_split_holds_out_whole_queries(triplets):
+    val = {q for q in QUERIES if split_of(q, VAL_FRACTION) == "val"}
+    assert 0 < len(val) < len(QUERIES)
+    ds = TripletDataset(triplets, split="all")
+    held = {e["query"] for e in ds.entries if e["split"] == "val"}
+    assert held == val and {e["query"] for e in ds.entries if e["split"] == "train"}.isdisjoint(held)
+
+
+def test_lr_schedule():
+    cfg = TrainConfig(triplets="t", out="o", steps=1000, warmup=100)
+    assert lr_factor(0, cfg) == pytest.approx(0.01) and lr_factor(99, cfg) == pytest.approx(1.0)
+    assert lr_factor(550, cfg) == pytest.approx(0.5) and lr_factor(999, cfg) < 1e-4
+    step = TrainConfig(triplets="t", out="o", steps=3000, warmup=100, decay="step")
+    assert [lr_factor(s, step) for s in (500, 900, 1300, 2999)] == [1.0, 0.5, 0.25, 1 / 32]
+
+
+def test_augment_is_deterministic_and_bounded():
+    img = torch.rand(1, 32, 32, generator=torch.Generator().manual_seed(0))
+    a, b = augment(img, seed_for(0, 1, 2)), augment(img, seed_for(0, 1, 2))
+    c = augment(img, seed_for(0, 1, 3))
+    assert torch.equal(a, b) and not torch.equal(a, c)
+    assert a.shape == img.shape and a.min() >= 0 and a.max() <= 1
+    assert torch.corrcoef(torch.stack([a.flatten(), img.flatten()]))[0, 1] > 0.8  # same picture, new exposure
+
+
+def test_resume_is_bit_for_bit(triplets, tmp_path):
+    """Stopped at step 3 (mid-epoch, between checkpoints 2 and 4) and resumed: identical to one run."""
+    whole = train(tiny_run(triplets, tmp_path / "whole", batch=4))  # 4 steps per epoch: crosses one
+    first = train(tiny_run(triplets, tmp_path / "split", batch=4, stop_at=3))
+    assert first["stopped"] and first["step"] == 3
+    state = read_checkpoint(tmp_path / "split/last.pt")["extra"]["train"]
+    assert state["step"] == 3 and set(state["rng"][0]) >= {"torch", "numpy", "python"}
+    rest = train(tiny_run(triplets, tmp_path / "split", batch=4, steps=999, lr=1.0, resume=True))  # saved settings win
+    assert rest["step"] == whole["step"] == 8 and not rest["stopped"]
+    assert losses_of(tmp_path / "split") == losses_of(tmp_path / "whole")
+    a = read_checkpoint(tmp_path / "whole/last.pt")["state_dict"]
+    b = read_checkpoint(tmp_path / "split/last.pt")["state_dict"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_workers_do_not_change_the_run(triplets, tmp_path):
+    """Data order and augmentation depend on seeds only, not on which process loads a batch."""
+    train(tiny_run(triplets, tmp_path / "w0", steps=3, val_every=3, ckpt_every=3))
+    train(tiny_run(triplets, tmp_path / "w2", steps=3, val_every=3, ckpt_every=3, workers=2))
+    assert losses_of(tmp_path / "w0") == losses_of(tmp_path / "w2")
+
+
+def test_loss_goes_down(triplets, tmp_path):
+    result = train(tiny_run(triplets, tmp_path / "run", steps=40, lr=5e-3, val_every=40, ckpt_every=40))
+    loss = [float(v) for v in losses_of(tmp_path / "run").values()]
+    assert np.mean(loss[-8:]) < 0.7 * np.mean(loss[:4])
+    assert 0 <= result["val"]["val_precision_3px"] <= 1 and result["val"]["val_pairs"] > 0
+
+
+def test_cli_writes_checkpoints_localize_loads(triplets, tmp_path):
+    run = tmp_path / "runs/cli"
+    res = CliRunner().invoke(app, ["train", "--model", "loftr", "--triplets", str(triplets), "--out", str(run),
+                                   "--config", "tiny", "--steps", "4", "--batch", "2", "--val-every", "2",
+                                   "--ckpt-every", "2", "--seed", "3"])
+    assert res.exit_code == 0, res.output
+    assert "finished at step 4" in res.output
+    assert load_model(run / "last.pt", "loftr").config.name == "tiny"
+    assert load_model(run / "best.pt", "loftr").kind == "loftr"
+    with open(run / "metrics.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["step"] for r in rows] == ["1", "2", "3", "4"]
+    assert rows[1]["val_precision_3px"] != "" and rows[0]["val_precision_3px"] == ""
+
+
+@pytest.mark.parametrize("layout, source, target", [
+    ("lightning", "loftr", "geoloftr"),  # public LoFTR: all but the depth branch and mergers
+    ("release", "geoloftr", "geoloftr"),  # public Geo-LoFTR release
+    ("ours", "loftr", "loftr"),
+])
+def test_init_from_checkpoints(triplets, tmp_path, layout, source, target):
+    torch.manual_seed(5)
+    src = build_model(source, get_config("tiny"))
+    sd = src.state_dict()
+    path = tmp_path / "init.ckpt"
+    if layout == "lightning":
+        torch.save({"state_dict": {f"matcher.{k}": v for k, v in sd.items()}}, path)
+    elif layout == "release":
+        torch.save({"model": {"models": {"matcher": sd}}}, path)
+    else:
+        save_checkpoint(path, src, "tiny")
+    train(tiny_run(triplets, tmp_path / "run", model=target, steps=1, lr=1e-12, init=str(path)))
+    got = read_checkpoint(tmp_path / "run/last.pt")["state_dict"]
+    for key in ("backbone.conv1.weight", "loftr_coarse.layers.0.q_proj.weight"):
+        assert torch.allclose(got[key], sd[key])
+    if source == "geoloftr":
+        assert torch.allclose(got["backbone_depth.conv1.weight"], sd["backbone_depth.conv1.weight"])
+
+
+def _cli(args: list[str]):
+    return CliRunner().invoke(app, ["train", *args])
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--config", "huge"], "unknown model config 'huge'"),
+    (["--steps", "0"], "--steps 0: must be a positive integer"),
+    (["--batch", "-1"], "--batch -1: must be a positive integer"),
+    (["--model", "superglue"], "--model 'superglue'"),
+    (["--val-fraction", "1.5"], "--val-fraction 1.5"),
+])
+def test_bad_options(triplets, tmp_path, extra, message):
+    res = _cli(["--triplets", str(triplets), "--out", str(tmp_path / "r"), *extra])
+    assert res.exit_code == 2 and message in res.output and "Traceback" not in res.output
+    assert not (tmp_path / "r").exists()
+
+
+def test_bad_folders(triplets, tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    res = _cli(["--triplets", str(empty), "--out", str(tmp_path / "r")])
+    assert res.exit_code == 2 and "no manifest.json" in res.output and not (tmp_path / "r").exists()
+    write_json(empty / "manifest.json", {"meta": {}, "count": 0, "items": {}})  # a writer run that made none
+    res = _cli(["--triplets", str(empty), "--out", str(tmp_path / "r")])
+    assert res.exit_code == 2 and "triplets" in res.output and len(res.output.strip().splitlines()) == 1
+    (tmp_path / "busy").mkdir()
+    save_checkpoint(tmp_path / "busy/last.pt", build_model("loftr", get_config("tiny")), "tiny")
+    res = _cli(["--triplets", str(triplets), "--out", str(tmp_path / "busy")])
+    assert res.exit_code == 2 and "--resume" in res.output
+
+
+@pytest.mark.parametrize("kind, config, message", [
+    ("geoloftr", "tiny", "keys the LoFTR lacks"),  # a Geo-LoFTR checkpoint for --model loftr
+    ("loftr", "compact", "shapes differ"),  # a compact checkpoint for the tiny config
+])
+def test_wrong_checkpoint(triplets, tmp_path, kind, config, message):
+    path = tmp_path / "other.pt"
+    save_checkpoint(path, build_model(kind, get_config(config)), config)
+    res = _cli(["--model", "loftr", "--config", "tiny", "--triplets", str(triplets), "--out", str(tmp_path / "r"),
+                "--init", str(path)])
+    assert res.exit_code == 2 and message in res.output and len(res.output.strip().splitlines()) == 1
+    assert not (tmp_path / "r/last.pt").exists()
+
+
+def test_unreadable_init(triplets, tmp_path):
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(UserError, match="not a checkpoint torch can load"):
+        train(tiny_run(triplets, tmp_path / "r", init=str(tmp_path / "junk.pt")))
+
+
+class _Oracle(torch.nn.Module):
+    """Matches every coarse query cell to its true window position plus a fixed error (pixels)."""
+
+    def __init__(self, error_px: float):
+        super().__init__()
+        self.error_px = error_px
+
+    def forward(self, batch):
+        pts = coarse_cell_pixels((SIZE // 8, SIZE // 8))
+        uv, valid = warp_query_to_window(batch, pts)
+        b_ids, i_ids = torch.where(valid)
+        return {"b_ids": b_ids, "mkpts0": pts[i_ids], "mkpts1": uv[b_ids, i_ids] + self.error_px / 2**0.5}
+
+
+@pytest.mark.parametrize("error_px, p1, p3", [(0.0, 1.0, 1.0), (2.0, 0.0, 1.0), (5.0, 0.0, 0.0)])
+def test_validation_precision(triplets, error_px, p1, p3):
+    """Precision at 1 / 3 px counts matches whose ground-truth warp lies within 1 / 3 px of the prediction."""
+    val = TripletDataset(triplets, split="val")
+    m = evaluate(_Oracle(error_px), DataLoader(val, batch_size=4), torch.device("cpu"))
+    assert m["val_precision_1px"] == pytest.approx(p1) and m["val_precision_3px"] == pytest.approx(p3)
+    assert m["val_pairs"] == len(val) and m["val_matches_per_pair"] > 10
+
+
+def test_torchrun_two_cpu_processes(triplets, tmp_path):
+    """DDP with gloo: two processes, each its share of the batches; rank 0 writes the run folder."""
+    run = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m", "mbl.cli",
+           "train", "--triplets", str(triplets), "--out", str(run), "--config", "tiny", "--steps", "2",
+           "--batch", "2", "--val-every", "2", "--ckpt-every", "2"]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300, cwd=Path(__file__).parents[1])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.count("finished at step 2") == 1  # only rank 0 reports
+    state = read_checkpoint(run / "last.pt")["extra"]["train"]
+    assert state["step"] == 2 and len(state["rng"]) == 2
+    assert list(losses_of(run)) == [1, 2]
