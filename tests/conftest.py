@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import pytest
+import torch
 
 from martian_cli.synth import synth_site
+
+# Small tensors on 2 cores: one thread avoids oversubscription (5-20x faster when other work runs).
+torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="session")
