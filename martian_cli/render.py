@@ -1,0 +1,796 @@
+"""MARTIAN renders of a site: orthographic maps, perspective observations, and datasets of both.
+
+No `bpy` here: `martian_cli.blender` owns Blender. This module chooses what to build (terrain crops at
+the resolution a frame needs, a coarse far field that still casts shadows into the crop), converts
+between the world frame W (map CRS metres, z = elevation) and Blender's local frame in one place
+(`LocalFrame`), and writes the on-disk contracts of DESIGN.md atomically.
+
+Renders are made from the site's true surface and albedo where it has them (synthetic sites), else from
+the DTM and orthoimage. A map's `_depth.tif` is the PRODUCT DTM seen by the map camera (what a vehicle
+has); `_truth_depth.tif` is the rendered surface's Z pass (evaluation only). Both: elevation = z_top - depth.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tomllib
+import warnings
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+
+from .blender import SUN_ANGLE_DEG, BlenderScene, HeightField, RenderSettings, Texture
+from .errors import UserError
+from .fileio import Manifest, atomic_path, parse_shard, write_json
+from .frames import MARTIAN_CAMERA, Grid, PinholeCamera, compass_to_paper_az, paper_to_compass_az, rotation_from_ypr
+from .geotiff import Raster, read_grid, write_geotiff
+from .site import Site, load_site, sample_bilinear, sample_pixels
+from .sun import MEAN_IRRADIANCE_W_M2
+
+AZ_CONVENTIONS = ("compass", "martian")
+DEFAULT_MAX_VERTICES = 1_500_000  # terrain vertices per frame: about 2 GB peak RSS with Blender and Cycles
+MAX_UPSAMPLE = 4  # finest mesh: a quarter of the surface's posting
+FAR_FIELD_VERTICES = 512  # far-field lattice per side at most
+EXPOSURE_PERCENTILE, EXPOSURE_LEVEL = 99.5, 0.9
+
+
+# ---------------------------------------------------------------------------------------------- sun
+
+@dataclass(frozen=True)
+class Sun:
+    elevation_deg: float
+    azimuth_deg: float  # compass: clockwise from north
+    irradiance_w_m2: float = MEAN_IRRADIANCE_W_M2
+    when: dict = field(default_factory=dict)  # utc / lmst / ls when the sun came from a time
+
+    def to_dict(self) -> dict:
+        return {"elevation_deg": self.elevation_deg, "azimuth_deg": self.azimuth_deg,
+                "azimuth_convention": "compass, clockwise from north",
+                "azimuth_martian_deg": compass_to_paper_az(self.azimuth_deg),
+                "irradiance_w_m2": self.irradiance_w_m2, "angular_diameter_deg": SUN_ANGLE_DEG, **self.when}
+
+
+def check_elevation(el: float) -> None:
+    if not 0.0 <= el <= 90.0:
+        raise UserError(f"sun elevation {el} deg is outside 0..90 deg")
+
+
+def make_sun(site: Site | None = None, el: float | None = None, az: float | None = None,
+             az_convention: str = "compass", utc: str | None = None, date: str | None = None,
+             lmst: str | None = None) -> Sun:
+    """The sun from --el/--az, or from --utc or --date + --lmst at the site's latitude/longitude."""
+    if az_convention not in AZ_CONVENTIONS:
+        raise UserError(f"unknown azimuth convention {az_convention!r}; use compass or martian")
+    timed = utc is not None or date is not None or lmst is not None
+    if timed:
+        if el is not None or az is not None:
+            raise UserError("give the sun either as --el/--az or as a time (--utc, or --date with --lmst), not both")
+        from .sun import format_hms, solar_irradiance_w_m2, sun_for
+
+        if site is None:
+            raise UserError("a sun from a time needs the site's latitude/longitude: pass a site")
+        lat, lon = site.center_latlon
+        pos = sun_for(lat, lon, utc=utc, date=date, lmst=lmst)
+        if pos.elevation_deg < 0.0:
+            raise UserError(f"the sun is below the horizon then (elevation {pos.elevation_deg:.1f} deg at "
+                            f"LMST {format_hms(pos.lmst_hours)}); pick a daytime LMST")
+        when = {"utc": pos.utc.isoformat().replace("+00:00", "Z"), "lmst": format_hms(pos.lmst_hours),
+                "ltst": format_hms(pos.ltst_hours), "ls_deg": pos.ls_deg,
+                "heliocentric_distance_au": pos.heliocentric_distance_au}
+        return Sun(pos.elevation_deg, pos.azimuth_deg, solar_irradiance_w_m2(pos.utc), when)
+    if el is None or az is None:
+        raise UserError("give the sun as --el and --az (degrees), or as --utc, or as --date with --lmst")
+    check_elevation(el)
+    if az_convention == "martian":
+        az = paper_to_compass_az(az)
+    return Sun(float(el), float(az) % 360.0)
+
+
+# --------------------------------------------------------------------------------- terrain sampling
+
+@dataclass(frozen=True)
+class LocalFrame:
+    """Blender's frame: world minus `origin` (the surface grid's centre and a round elevation)."""
+
+    origin: np.ndarray
+
+    def to_local(self, p_world) -> np.ndarray:
+        return np.asarray(p_world, dtype=np.float64) - self.origin
+
+    def heightfield(self, hf: HeightField) -> HeightField:
+        return HeightField((hf.z - self.origin[2]).astype(np.float32), hf.x0 - self.origin[0],
+                           hf.y0 - self.origin[1], hf.spacing)
+
+    def texture(self, tex: Texture) -> Texture:
+        return Texture(tex.data, tex.x0 - self.origin[0], tex.y0 - self.origin[1], tex.res)
+
+
+def _intersect(a, b):
+    return (max(a[0], b[0]), max(a[1], b[1]), min(a[2], b[2]), min(a[3], b[3]))
+
+
+def mesh_spacing(surface_res: float, wanted: float) -> float:
+    """Lattice spacing for a wanted ground resolution: an integer fraction (up to 1/4) or multiple of
+    the surface's posting, so the surface's own samples stay vertices."""
+    if wanted < surface_res:
+        return surface_res / min(MAX_UPSAMPLE, math.ceil(surface_res / wanted - 1e-6))
+    return surface_res * max(1, math.floor(wanted / surface_res + 1e-6))
+
+
+def coarser_spacing(surface_res: float, spacing: float) -> float:
+    """The next allowed lattice spacing above `spacing` (see `mesh_spacing`)."""
+    if spacing < surface_res * (1 - 1e-9):
+        return surface_res / (round(surface_res / spacing) - 1)
+    return surface_res * (round(spacing / surface_res) + 1)
+
+
+def sample_lattice(raster: Raster, bounds, spacing: float) -> HeightField:
+    """Elevations on a lattice of `spacing` aligned with the raster's pixel centres, covering `bounds`
+    within the raster (up to its outer pixel edges, edge values held). Upsampling is cubic, decimation
+    is low-pass filtered; lattice points next to no-data are NaN."""
+    g = raster.grid
+    xc0, yc0 = (float(v) for v in g.pixel_to_world(0, 0))
+    xmin, ymin, xmax, ymax = _intersect(bounds, g.bounds)
+    # one node at or beyond each side, so the mesh covers the bounds' edges
+    i0, i1 = math.floor((xmin - xc0) / spacing + 1e-9), math.ceil((xmax - xc0) / spacing - 1e-9)
+    j0, j1 = math.floor((yc0 - ymax) / spacing + 1e-9), math.ceil((yc0 - ymin) / spacing - 1e-9)
+    if i1 <= i0 or j1 <= j0:
+        raise UserError("the requested region does not overlap the site")
+    cols = np.arange(i0, i1 + 1) * (spacing / g.res)
+    rows = np.arange(j0, j1 + 1) * (spacing / g.res)
+    c_lo, c_hi = max(int(math.floor(cols[0])) - 4, 0), min(int(math.ceil(cols[-1])) + 5, g.width)
+    r_lo, r_hi = max(int(math.floor(rows[0])) - 4, 0), min(int(math.ceil(rows[-1])) + 5, g.height)
+    sub = raster.data[r_lo:r_hi, c_lo:c_hi].astype(np.float64)
+    nan = ~np.isfinite(sub)
+    z = np.full((len(rows), len(cols)), np.nan, np.float32)
+    if not nan.all():
+        if nan.any():  # fill holes with the nearest value so filters and splines stay finite
+            idx = ndimage.distance_transform_edt(nan, return_distances=False, return_indices=True)
+            sub = sub[tuple(idx)]
+        ratio = spacing / g.res
+        if ratio > 1:
+            sub = ndimage.gaussian_filter(sub, sigma=0.5 * ratio, mode="nearest")
+        cc = np.clip(cols - c_lo, 0, sub.shape[1] - 1)
+        rr = np.clip(rows - r_lo, 0, sub.shape[0] - 1)
+        R, C = np.meshgrid(rr, cc, indexing="ij")
+        z = ndimage.map_coordinates(sub, [R, C], order=3 if ratio < 1 else 1, mode="nearest").astype(np.float32)
+        if nan.any():
+            z[ndimage.map_coordinates(nan.astype(np.float32), [R, C], order=1, mode="nearest") > 0] = np.nan
+    return HeightField(z, xc0 + i0 * spacing, yc0 - j0 * spacing, spacing)
+
+
+def resample_held(raster: Raster, grid: Grid) -> np.ndarray:
+    """Bilinear NaN-aware resampling onto `grid`, holding edge values out to the raster's pixel edges
+    (pixel-is-area: the outer half pixel has data too); NaN beyond them."""
+    if not raster.grid.crs.same_as(grid.crs):
+        raise UserError("rasters are in different CRSs; reproject one onto the other first")
+    x, _ = grid.pixel_to_world(np.arange(grid.width), 0)
+    _, y = grid.pixel_to_world(0, np.arange(grid.height))
+    cc, rr = raster.grid.world_to_pixel(x, y)
+    C, R = np.meshgrid(cc, rr)
+    h, w = raster.data.shape
+    Cc, Rc = np.clip(C, 0, w - 1), np.clip(R, 0, h - 1)
+    z = sample_pixels(raster.data, Cc, Rc)
+    z[(np.abs(Cc - C) > 0.5) | (np.abs(Rc - R) > 0.5)] = np.nan
+    return z.astype(np.float32)
+
+
+def reflectance(data: np.ndarray) -> np.ndarray:
+    """Albedo raster -> reflectance 0..1 (integer images scaled by their type's maximum)."""
+    if data.dtype.kind in "ui":
+        return data.astype(np.float32) / np.float32(np.iinfo(data.dtype).max)
+    return np.clip(data.astype(np.float32), 0.0, 1.0)
+
+
+def texture_crop(raster: Raster, bounds, max_px: int = 4096) -> Texture:
+    """The albedo covering `bounds` (one pixel of margin), block-averaged if over `max_px` a side."""
+    g = raster.grid
+    xmin, ymin, xmax, ymax = bounds
+    c0 = max(int(math.floor((xmin - g.x0) / g.res)) - 1, 0)
+    c1 = min(int(math.ceil((xmax - g.x0) / g.res)) + 1, g.width)
+    r0 = max(int(math.floor((g.y0 - ymax) / g.res)) - 1, 0)
+    r1 = min(int(math.ceil((g.y0 - ymin) / g.res)) + 1, g.height)
+    data = reflectance(raster.data[r0:r1, c0:c1])
+    k = max(1, math.ceil(max(data.shape) / max_px))
+    if k > 1:
+        h, w = data.shape[0] // k * k, data.shape[1] // k * k
+        data = data[:h, :w].reshape(h // k, k, w // k, k).mean(axis=(1, 3))
+    return Texture(data, g.x0 + c0 * g.res, g.y0 - r0 * g.res, g.res * k)
+
+
+def _block_reduce(a: np.ndarray, k: int, fn) -> np.ndarray:
+    h, w = -(-a.shape[0] // k) * k, -(-a.shape[1] // k) * k
+    p = np.full((h, w), np.nan, np.float32)
+    p[:a.shape[0], :a.shape[1]] = a
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN blocks stay NaN
+        return fn(p.reshape(h // k, k, w // k, k), axis=(1, 3))
+
+
+def to_gray(radiance: np.ndarray, bits: int = 8) -> tuple[np.ndarray, dict]:
+    """Linear radiance -> 8/16-bit image with auto exposure (a percentile of the frame to a fixed level)."""
+    if bits not in (8, 16):
+        raise UserError(f"--bits {bits}: images are 8 or 16 bits")
+    full = 2 ** bits - 1
+    vals = radiance[np.isfinite(radiance)][::7]
+    p = float(np.percentile(vals, EXPOSURE_PERCENTILE)) if vals.size else 0.0
+    gain = EXPOSURE_LEVEL / p if p > 0 else 1.0
+    img = np.clip(np.rint(np.nan_to_num(radiance) * (gain * full)), 0, full).astype(np.uint8 if bits == 8 else np.uint16)
+    return img, {"mode": "auto", "percentile": EXPOSURE_PERCENTILE, "level": EXPOSURE_LEVEL, "gain": gain,
+                 "bits": bits, "definition": "pixel / (2^bits - 1) = gain * radiance [W m^-2 sr^-1], linear"}
+
+
+# ---------------------------------------------------------------------------------------- renderer
+
+@dataclass(frozen=True)
+class Pose:
+    R_world_from_cam: np.ndarray
+    center_world: np.ndarray
+    altitude_agl: float
+    ground_elevation: float
+    attitude: dict  # yaw/pitch/roll in degrees
+
+
+class SiteRenderer:
+    """A site ready to render: surface, albedo, product DTM and one Blender scene (made on first render)."""
+
+    def __init__(self, site: Site, settings: RenderSettings | None = None,
+                 max_vertices: int = DEFAULT_MAX_VERTICES):
+        self.settings = settings or RenderSettings()
+        self.settings.check()
+        self.site = site
+        self.max_vertices = max_vertices
+        self.surface = site.render_surface()
+        self.albedo = site.render_albedo()
+        self.dtm = site.dtm()
+        self.layers = {"surface": "truth_surface" if site.has("truth_surface") else "dtm",
+                       "albedo": "truth_albedo" if site.has("truth_albedo") else "ortho"}
+        z = self.surface.data
+        if not np.isfinite(z).any():
+            raise UserError(f"site {site.folder}: the {self.layers['surface']} layer has no data")
+        g = self.surface.grid
+        self.bounds = g.bounds
+        cx, cy = g.center
+        self.frame = LocalFrame(np.array([cx, cy, float(np.round(np.nanmedian(z)))]))
+        self.z_min = float(np.nanmin(z))
+        self.z_top = float(np.ceil(max(np.nanmax(z), np.nanmax(self.dtm.data)) + 1.0))
+        # coarse lattice of the whole site: shadows and bounce light from outside a frame's crop
+        k = max(4, math.ceil(max(g.width, g.height) / FAR_FIELD_VERTICES))
+        self.far_spacing = k * g.res
+        self.margin = max(16.0, 3.0 * self.far_spacing)
+        self._far = sample_lattice(self.surface, self.bounds, self.far_spacing)
+        self._zmin_blocks = _block_reduce(z, k, np.nanmin)  # conservative footprints
+        self._block = k
+        self._scene: BlenderScene | None = None
+
+    @property
+    def scene(self) -> BlenderScene:
+        if self._scene is None:
+            self._scene = BlenderScene(self.settings)
+        return self._scene
+
+    def start(self) -> None:
+        """Start Blender now (it starts on the first render otherwise): device errors come early."""
+        self.scene  # noqa: B018
+
+    # ----------------------------------------------------------------------------------- terrain
+    def _use_terrain(self, view_bounds, spacing: float) -> None:
+        """Near mesh over the view plus margin at `spacing`, far field elsewhere (hole under the near)."""
+        near_bounds = _intersect(_grow(view_bounds, self.margin), self.bounds)
+        key = (near_bounds, spacing)
+        if self.scene._terrain_key == key:
+            return
+        near = sample_lattice(self.surface, near_bounds, spacing)
+        far = None
+        if near_bounds != self.bounds:  # the near mesh does not cover the site: far field around it
+            far = HeightField(self._far.z.copy(), self._far.x0, self._far.y0, self._far.spacing)
+            hole = _grow(view_bounds, self.margin - 2.0 * self.far_spacing)
+            xs = far.x0 + np.arange(far.z.shape[1]) * far.spacing
+            ys = far.y0 - np.arange(far.z.shape[0]) * far.spacing
+            inside_x = (xs > hole[0]) & (xs < hole[2])
+            inside_y = (ys > hole[1]) & (ys < hole[3])
+            far.z[np.ix_(inside_y, inside_x)] = np.nan
+            far = self.frame.heightfield(far)
+        tex = texture_crop(self.albedo, near_bounds)
+        self.scene.set_terrain(self.frame.heightfield(near), self.frame.texture(tex), far, key=key)
+
+    def _vertices(self, bounds, spacing: float) -> float:
+        b = _intersect(_grow(bounds, self.margin), self.bounds)
+        return ((b[2] - b[0]) / spacing + 1) * ((b[3] - b[1]) / spacing + 1)
+
+    # -------------------------------------------------------------------------------------- maps
+    def map_grid(self, region=None, res: float | None = None) -> Grid:
+        """The map grid: the site's ortho grid (or one of pixel `res` anchored on it), cropped to `region`
+        (xmin, ymin, xmax, ymax in world metres) and snapped outward to whole pixels."""
+        g0 = read_grid(self.site.path("ortho"))
+        res = float(res or g0.res)
+        if res <= 0:
+            raise UserError(f"--res {res}: map resolution must be positive (metres per pixel)")
+        sb = self.bounds
+        region = region or sb
+        xmin, ymin, xmax, ymax = region
+        if xmin >= xmax or ymin >= ymax:
+            raise UserError(f"--region {region}: need xmin < xmax and ymin < ymax (world metres)")
+        if xmin < sb[0] - 1e-6 or ymin < sb[1] - 1e-6 or xmax > sb[2] + 1e-6 or ymax > sb[3] + 1e-6:
+            raise UserError(f"--region {_fmt_bounds(region)} leaves the site {_fmt_bounds(sb)} (world metres)")
+        c0 = math.floor((xmin - g0.x0) / res + 1e-6)
+        c1 = math.ceil((xmax - g0.x0) / res - 1e-6)
+        r0 = math.floor((g0.y0 - ymax) / res + 1e-6)
+        r1 = math.ceil((g0.y0 - ymin) / res - 1e-6)
+        return Grid(g0.x0 + c0 * res, g0.y0 - r0 * res, res, c1 - c0, r1 - r0, g0.crs)
+
+    def render_map(self, sun: Sun, grid: Grid, tile_px: int = 1024, progress=None) -> dict:
+        """Orthographic nadir map on `grid`, in tiles. Returns radiance, truth depth, product depth."""
+        spacing = mesh_spacing(self.surface.grid.res, grid.res)
+        while tile_px > 64 and self._vertices((0, 0, tile_px * grid.res, tile_px * grid.res), spacing) > self.max_vertices:
+            tile_px //= 2
+        radiance = np.zeros(grid.shape, np.float32)
+        truth = np.full(grid.shape, np.nan, np.float32)
+        self.scene.set_sun(sun.elevation_deg, sun.azimuth_deg, sun.irradiance_w_m2)
+        z_top_local = self.z_top - self.frame.origin[2]
+        clip = self.z_top - self.z_min + 10.0
+        for r0 in range(0, grid.height, tile_px):
+            for c0 in range(0, grid.width, tile_px):
+                t = grid.window(c0, r0, min(tile_px, grid.width - c0), min(tile_px, grid.height - r0))
+                self._use_terrain(t.bounds, spacing)
+                cx, cy, _ = self.frame.to_local([*t.center, 0.0])
+                f = self.scene.render_ortho(cx, cy, z_top_local, t.width, t.height, t.res, clip)
+                radiance[r0:r0 + t.height, c0:c0 + t.width] = f.radiance
+                truth[r0:r0 + t.height, c0:c0 + t.width] = f.depth
+                if progress is not None:
+                    progress(t.width * t.height)
+        product = (self.z_top - resample_held(self.dtm, grid)).astype(np.float32)
+        return {"radiance": radiance, "truth_depth": truth, "depth": product, "grid": grid,
+                "mesh_spacing_m": spacing, "tile_px": tile_px}
+
+    # ------------------------------------------------------------------------------ observations
+    def pose(self, x: float | None = None, y: float | None = None, altitude_agl: float = 100.0,
+             yaw: float = 0.0, pitch: float = 0.0, roll: float = 0.0) -> Pose:
+        """Camera at (x, y) world metres (default the site centre), `altitude_agl` above the surface."""
+        if altitude_agl <= 0:
+            raise UserError(f"altitude {altitude_agl} m above ground puts the camera at or below the terrain; "
+                            "give a positive --alt")
+        cx, cy = self.surface.grid.center
+        x = cx if x is None else float(x)
+        y = cy if y is None else float(y)
+        ground = float(sample_bilinear(self.surface, x, y))
+        if not math.isfinite(ground):
+            raise UserError(f"no terrain under the camera at ({x:.2f}, {y:.2f}); the site covers "
+                            f"{_fmt_bounds(self.bounds)} (world metres)")
+        R = rotation_from_ypr(yaw, pitch, roll)
+        return Pose(R, np.array([x, y, ground + altitude_agl]), float(altitude_agl), ground,
+                    {"yaw_deg": yaw, "pitch_deg": pitch, "roll_deg": roll})
+
+    def footprint(self, cam: PinholeCamera, pose: Pose) -> tuple[np.ndarray, np.ndarray] | None:
+        """Image corners on the ground, conservative: on the lowest plane under the footprint.
+        Returns (corners (4, 3) world, corner ray directions per unit depth (4, 3)), or None if a
+        corner ray does not go down (the image sees the horizon)."""
+        uv = np.array([[-0.5, -0.5], [cam.width - 0.5, -0.5], [cam.width - 0.5, cam.height - 0.5],
+                       [-0.5, cam.height - 0.5]])
+        d = np.stack([(uv[:, 0] - cam.cx) / cam.fx, (uv[:, 1] - cam.cy) / cam.fy, np.ones(4)], 1)
+        d = d @ pose.R_world_from_cam.T  # world direction per unit depth along the optical axis
+        if (d[:, 2] > -1e-3).any():
+            return None
+        C = pose.center_world
+        z0 = self.z_min
+        g, k = self.surface.grid, self._block
+        for _ in range(4):  # raise the plane to the lowest ground inside the footprint
+            P = C + ((z0 - C[2]) / d[:, 2])[:, None] * d
+            c_lo, r_lo = g.world_to_pixel(P[:, 0].min(), P[:, 1].max())
+            c_hi, r_hi = g.world_to_pixel(P[:, 0].max(), P[:, 1].min())
+            blk = self._zmin_blocks[max(int(r_lo) // k, 0):max(int(r_hi) // k + 1, 0),
+                                    max(int(c_lo) // k, 0):max(int(c_hi) // k + 1, 0)]
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                zlo = float(np.nanmin(blk)) if blk.size else math.nan
+            if not zlo > z0 + 1e-3:
+                break
+            z0 = min(zlo, C[2] - 1.0)
+        return C + ((z0 - C[2]) / d[:, 2])[:, None] * d, d
+
+    def footprint_inside(self, cam: PinholeCamera, pose: Pose) -> bool:
+        fp = self.footprint(cam, pose)
+        if fp is None:
+            return False
+        P = fp[0]
+        b = self.bounds
+        return bool((P[:, 0] >= b[0]).all() and (P[:, 0] <= b[2]).all() and (P[:, 1] >= b[1]).all()
+                    and (P[:, 1] <= b[3]).all())
+
+    def check_observation(self, cam: PinholeCamera, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
+        """The footprint (as `footprint`), or a UserError if it is not all on the site's ground."""
+        fp = self.footprint(cam, pose)
+        if fp is None:
+            raise UserError("the camera sees the horizon (pitch too high for a ground footprint); use a smaller --pitch")
+        if not self.footprint_inside(cam, pose):
+            P = fp[0]
+            raise UserError(f"the camera footprint {_fmt_bounds((P[:, 0].min(), P[:, 1].min(), P[:, 0].max(), P[:, 1].max()))}"
+                            f" leaves the site {_fmt_bounds(self.bounds)} (world metres); lower --alt or move --xy inward")
+        return fp
+
+    def render_observation(self, sun: Sun, cam: PinholeCamera, pose: Pose) -> dict:
+        """A perspective frame: radiance and depth along the optical axis (NaN where no surface)."""
+        P, d = self.check_observation(cam, pose)
+        view = (P[:, 0].min(), P[:, 1].min(), P[:, 0].max(), P[:, 1].max())
+        # finest ground sample: the smallest planar depth to the highest ground in view, over the focal
+        # length (planar depth is affine on a plane, so its minimum is at a corner)
+        zmax = float(np.nanmax(self.surface.data[_window(self.surface.grid, view)]))
+        C = pose.center_world
+        nearest = max(float(np.min((zmax - C[2]) / d[:, 2])), 1.0)
+        res = self.surface.grid.res
+        spacing = mesh_spacing(res, nearest / max(cam.fx, cam.fy))
+        while self._vertices(view, spacing) > self.max_vertices:
+            spacing = coarser_spacing(res, spacing)
+        self._use_terrain(view, spacing)
+        self.scene.set_sun(sun.elevation_deg, sun.azimuth_deg, sun.irradiance_w_m2)
+        b = self.bounds
+        clip = 3.0 * (math.hypot(b[2] - b[0], b[3] - b[1]) + pose.altitude_agl)
+        f = self.scene.render_pinhole(cam, pose.R_world_from_cam, self.frame.to_local(C), clip)
+        return {"radiance": f.radiance, "depth": f.depth, "mesh_spacing_m": spacing}
+
+    def render_meta(self) -> dict:
+        s = self.settings
+        return {"engine": s.engine, "device": self.scene.device, "samples": s.samples, "denoise": s.denoise,
+                "sky_fraction": s.sky_fraction, "surface": self.layers["surface"], "albedo": self.layers["albedo"]}
+
+
+def _grow(b, m: float):
+    return (b[0] - m, b[1] - m, b[2] + m, b[3] + m)
+
+
+def _fmt_bounds(b) -> str:
+    return f"x {b[0]:.1f}..{b[2]:.1f}, y {b[1]:.1f}..{b[3]:.1f}"
+
+
+def _window(g: Grid, b) -> tuple[slice, slice]:
+    c0, r0 = g.world_to_pixel(b[0], b[3])
+    c1, r1 = g.world_to_pixel(b[2], b[1])
+    return (slice(max(int(r0), 0), max(int(math.ceil(r1)) + 1, 1)),
+            slice(max(int(c0), 0), max(int(math.ceil(c1)) + 1, 1)))
+
+
+# ------------------------------------------------------------------------------------------ writers
+
+_NAME_OK = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_.-")
+
+
+def check_name(name: str, what: str) -> str:
+    if not name or not set(name) <= _NAME_OK or name.startswith("."):
+        raise UserError(f"{what} {name!r}: use letters, digits, '_', '-' and '.' only")
+    return name
+
+
+def write_map(out: str | os.PathLike, name: str, renderer: SiteRenderer, sun: Sun, result: dict,
+              bits: int = 8) -> list[Path]:
+    """maps/<name>.tif, <name>_depth.tif (product DTM), <name>_truth_depth.tif, <name>.json."""
+    maps = Path(out) / "maps"
+    grid: Grid = result["grid"]
+    img, exposure = to_gray(result["radiance"], bits)
+    paths = [maps / f"{name}.tif", maps / f"{name}_depth.tif", maps / f"{name}_truth_depth.tif", maps / f"{name}.json"]
+    write_geotiff(paths[0], img, grid)
+    write_geotiff(paths[1], result["depth"], grid)
+    write_geotiff(paths[2], result["truth_depth"], grid)
+    lat, lon = grid.crs.to_latlon(*grid.center)
+    write_json(paths[3], {
+        "name": name, "site": renderer.site.name, "kind": "map",
+        "image": paths[0].name, "depth": paths[1].name, "truth_depth": paths[2].name,
+        "camera": {"model": "orthographic", "nadir": True, "north_up": True, "z_top": renderer.z_top},
+        "grid": grid.to_dict(), "resolution_m": grid.res, "center_latlon": [float(lat), float(lon)],
+        "z_top": renderer.z_top,
+        "depth_definition": "float32 metres below z_top: elevation = z_top - depth; NaN = no data",
+        "surfaces": {"image": renderer.layers["surface"], "depth": "dtm (product: what localization uses)",
+                     "truth_depth": f"{renderer.layers['surface']} (Blender Z pass; evaluation only)",
+                     "albedo": renderer.layers["albedo"]},
+        "sun": sun.to_dict(),
+        "render": {**renderer.render_meta(), "tile_px": result["tile_px"], "mesh_spacing_m": result["mesh_spacing_m"]},
+        "exposure": exposure,
+    })
+    return paths
+
+
+def write_observation(out: str | os.PathLike, obs_id: str, renderer: SiteRenderer, sun: Sun,
+                      cam: PinholeCamera, pose: Pose, result: dict, bits: int = 8) -> list[Path]:
+    """queries/<id>.png, <id>_depth.npz (key 'depth'), <id>.json."""
+    import cv2
+
+    q = Path(out) / "queries"
+    img, exposure = to_gray(result["radiance"], bits)
+    paths = [q / f"{obs_id}.png", q / f"{obs_id}_depth.npz", q / f"{obs_id}.json"]
+    ok, png = cv2.imencode(".png", img)
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    with atomic_path(paths[0]) as tmp:
+        tmp.write_bytes(png.tobytes())
+    with atomic_path(paths[1]) as tmp, open(tmp, "wb") as fh:
+        np.savez_compressed(fh, depth=result["depth"].astype(np.float32))
+    crs = renderer.surface.grid.crs
+    lat, lon = crs.to_latlon(pose.center_world[0], pose.center_world[1])
+    write_json(paths[2], {
+        "id": obs_id, "site": renderer.site.name, "kind": "observation",
+        "image": paths[0].name, "depth": paths[1].name,
+        "camera": cam.to_dict(),
+        "R_world_from_cam": np.asarray(pose.R_world_from_cam).tolist(),
+        "center_world": [float(v) for v in pose.center_world],
+        "altitude_agl": pose.altitude_agl, "ground_elevation": pose.ground_elevation, **pose.attitude,
+        "center_latlon": [float(lat), float(lon)], "crs": crs.to_dict(),
+        "depth_definition": "float32 metres along the optical axis (OpenCV camera z); NaN = no surface",
+        "sun": sun.to_dict(),
+        "render": {**renderer.render_meta(), "mesh_spacing_m": result["mesh_spacing_m"]},
+        "exposure": exposure,
+    })
+    return paths
+
+
+def _progress(show: bool = True):
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    return Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
+                    TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
+                    console=Console(stderr=True), transient=True, disable=not show)
+
+
+# ------------------------------------------------------------------------------------ one-shot render
+
+@dataclass(frozen=True)
+class MapRequest:
+    name: str = "map"
+    region: tuple[float, float, float, float] | None = None  # world metres; None = the whole site
+    res: float | None = None  # metres per pixel; None = the site ortho's
+    tile_px: int = 1024
+
+
+@dataclass(frozen=True)
+class ObservationRequest:
+    id: str = "obs_0000"
+    x: float | None = None  # world metres; None = the site centre
+    y: float | None = None
+    altitude_agl: float = 100.0
+    yaw: float = 0.0
+    pitch: float = 0.0
+    roll: float = 0.0
+    camera: PinholeCamera = MARTIAN_CAMERA
+
+
+def render(out: str | os.PathLike = "mars-mbl-out", site: str | os.PathLike | None = None,
+           sun: dict | None = None, settings: RenderSettings | None = None,
+           map_request: MapRequest | None = MapRequest(), observation: ObservationRequest | None = ObservationRequest(),
+           bits: int = 8, show_progress: bool = True) -> list[Path]:
+    """`mars-mbl render`: a map and/or one observation of a site under one sun. Everything is checked
+    before anything is written. `sun` holds make_sun's keywords (el/az/az_convention or utc/date/lmst)."""
+    settings = settings or RenderSettings()
+    settings.check()
+    if bits not in (8, 16):
+        raise UserError(f"--bits {bits}: images are 8 or 16 bits")
+    if map_request is None and observation is None:
+        raise UserError("nothing to render: both the map and the observation are switched off")
+    s = load_site(site)
+    the_sun = make_sun(s, **(sun or {}))
+    r = SiteRenderer(s, settings)
+    grid = pose = None
+    if map_request is not None:
+        check_name(map_request.name, "map name")
+        grid = r.map_grid(map_request.region, map_request.res)
+    if observation is not None:
+        check_name(observation.id, "observation id")
+        o = observation
+        pose = r.pose(o.x, o.y, o.altitude_agl, o.yaw, o.pitch, o.roll)
+        r.check_observation(o.camera, pose)
+    r.start()  # Blender up (and its device checked) before the progress bar shows
+    written: list[Path] = []
+    with _progress(show_progress) as bar:
+        task = bar.add_task("rendering", total=(grid.width * grid.height if grid else 0)
+                            + (observation.camera.width * observation.camera.height if observation else 0))
+        if map_request is not None:
+            result = r.render_map(the_sun, grid, map_request.tile_px, progress=lambda n: bar.advance(task, n))
+            written += write_map(out, map_request.name, r, the_sun, result, bits)
+        if observation is not None:
+            result = r.render_observation(the_sun, observation.camera, pose)
+            written += write_observation(out, observation.id, r, the_sun, observation.camera, pose, result, bits)
+            bar.advance(task, observation.camera.width * observation.camera.height)
+    return written
+
+
+# ------------------------------------------------------------------------------------------- datasets
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    """What `mars-mbl render dataset` makes. Observation ranges are [lo, hi] (uniform per observation;
+    lo == hi is fixed); map suns are lists (every elevation x every azimuth; elevation 90 once)."""
+
+    seed: int = 0
+    site: str | None = None
+    observations: int = 100
+    altitude_m: tuple[float, float] = (64.0, 200.0)
+    yaw_deg: tuple[float, float] = (0.0, 360.0)
+    pitch_deg: tuple[float, float] = (0.0, 0.0)
+    roll_deg: tuple[float, float] = (0.0, 0.0)
+    obs_sun_el_deg: tuple[float, float] = (40.0, 40.0)
+    obs_sun_az_deg: tuple[float, float] = (180.0, 180.0)
+    camera: PinholeCamera = MARTIAN_CAMERA
+    map_sun_el_deg: tuple[float, ...] = (30.0, 60.0, 90.0)
+    map_sun_az_deg: tuple[float, ...] = (0.0, 90.0, 180.0, 270.0)
+    map_res_m: float | None = None
+    map_region: tuple[float, float, float, float] | None = None
+    tile_px: int = 1024
+    az_convention: str = "compass"
+    bits: int = 8
+    render: RenderSettings = RenderSettings()
+
+    def check(self) -> None:
+        self.render.check()
+        if self.observations < 0:
+            raise UserError(f"observations {self.observations}: need 0 or more")
+        if self.az_convention not in AZ_CONVENTIONS:
+            raise UserError(f"unknown azimuth convention {self.az_convention!r}; use compass or martian")
+        for name in ("altitude_m", "yaw_deg", "pitch_deg", "roll_deg", "obs_sun_el_deg", "obs_sun_az_deg"):
+            lo, hi = getattr(self, name)
+            if lo > hi:
+                raise UserError(f"{name} [{lo}, {hi}]: need lo <= hi")
+        if self.altitude_m[0] <= 0:
+            raise UserError(f"altitude_m {list(self.altitude_m)}: altitudes above ground must be positive")
+        for el in (*self.obs_sun_el_deg, *self.map_sun_el_deg):
+            check_elevation(el)
+        if self.bits not in (8, 16):
+            raise UserError(f"bits {self.bits}: images are 8 or 16 bits")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["camera"] = self.camera.to_dict()
+        return d
+
+
+_TOML_KEYS = {
+    "": {"seed": "seed", "site": "site"},
+    "observations": {"count": "observations", "altitude_m": "altitude_m", "yaw_deg": "yaw_deg",
+                     "pitch_deg": "pitch_deg", "roll_deg": "roll_deg", "sun_el_deg": "obs_sun_el_deg",
+                     "sun_az_deg": "obs_sun_az_deg", "camera": "camera"},
+    "maps": {"sun_el_deg": "map_sun_el_deg", "sun_az_deg": "map_sun_az_deg", "res_m": "map_res_m",
+             "region": "map_region", "tile_px": "tile_px"},
+    "render": {"engine": "engine", "device": "device", "samples": "samples", "denoise": "denoise",
+               "sky_fraction": "sky_fraction", "bits": "bits", "az_convention": "az_convention"},
+}
+_RANGES = ("altitude_m", "yaw_deg", "pitch_deg", "roll_deg", "obs_sun_el_deg", "obs_sun_az_deg")
+_LISTS = ("map_sun_el_deg", "map_sun_az_deg")
+
+
+def camera_from_dict(d: dict) -> PinholeCamera:
+    """A camera block {"model": "pinhole", width, height, fx, fy, cx, cy} or {width, height, focal_mm,
+    sensor_mm}; a query JSON (with a "camera" block) works too."""
+    d = d.get("camera", d)
+    try:
+        if "fx" in d:
+            return PinholeCamera.from_dict(d)
+        return PinholeCamera.from_lens(int(d["width"]), int(d["height"]), float(d["focal_mm"]), float(d["sensor_mm"]))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise UserError(f"camera {d}: need width, height and fx, fy, cx, cy (pixels) or focal_mm, sensor_mm ({exc})") from None
+
+
+def dataset_config(path: str | os.PathLike | None = None, **overrides) -> DatasetConfig:
+    """A TOML config (sections: top level, [observations], [maps], [render]) with keyword overrides
+    (DatasetConfig field names, RenderSettings fields engine/device/samples/denoise/sky_fraction)."""
+    values: dict = {}
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise UserError(f"{p}: no such config file")
+        try:
+            doc = tomllib.loads(p.read_text())
+        except tomllib.TOMLDecodeError as exc:
+            raise UserError(f"{p}: not valid TOML ({exc})") from None
+        for section, table in [("", {k: v for k, v in doc.items() if not isinstance(v, dict)})] + \
+                [(k, v) for k, v in doc.items() if isinstance(v, dict)]:
+            if section not in _TOML_KEYS:
+                raise UserError(f"{p}: unknown section [{section}]; use [observations], [maps], [render]")
+            for key, value in table.items():
+                if key not in _TOML_KEYS[section]:
+                    raise UserError(f"{p}: unknown key {key!r} in [{section or 'top level'}]; "
+                                    f"known: {', '.join(_TOML_KEYS[section])}")
+                values[_TOML_KEYS[section][key]] = value
+    values.update({k: v for k, v in overrides.items() if v is not None})
+    render_keys = {"engine", "device", "samples", "denoise", "sky_fraction"}
+    settings = RenderSettings(**{k: values.pop(k) for k in list(values) if k in render_keys})
+    try:
+        for k in _RANGES:
+            if k in values:
+                v = values[k]
+                values[k] = (float(v), float(v)) if isinstance(v, (int, float)) else tuple(float(x) for x in v)
+                if len(values[k]) != 2:
+                    raise ValueError(f"{k} needs one number or [lo, hi]")
+        for k in _LISTS:
+            if k in values:
+                v = values[k]
+                values[k] = (float(v),) if isinstance(v, (int, float)) else tuple(float(x) for x in v)
+        if values.get("map_region") is not None:
+            values["map_region"] = tuple(float(x) for x in values["map_region"])
+            if len(values["map_region"]) != 4:
+                raise ValueError("map region needs [xmin, ymin, xmax, ymax]")
+        if isinstance(values.get("camera"), dict):
+            values["camera"] = camera_from_dict(values["camera"])
+        cfg = DatasetConfig(**values, render=settings)
+    except (TypeError, ValueError) as exc:
+        raise UserError(f"dataset config: {exc}") from None
+    cfg.check()
+    return cfg
+
+
+def map_suns(cfg: DatasetConfig) -> list[tuple[str, Sun]]:
+    """(name, sun) of every map: each elevation x each azimuth, the zenith sun once."""
+    out = []
+    for el in cfg.map_sun_el_deg:
+        for az in cfg.map_sun_az_deg[:1] if el == 90.0 else cfg.map_sun_az_deg:
+            az_c = paper_to_compass_az(az) if cfg.az_convention == "martian" else az % 360.0
+            out.append((f"map_el{el:g}_az{az_c:g}", Sun(el, az_c)))
+    return out
+
+
+MAX_POSE_TRIES = 5000
+
+
+def sample_observation(r: SiteRenderer, cfg: DatasetConfig, i: int) -> tuple[Pose, Sun]:
+    """Observation i of the dataset: depends only on (seed, i), so shards agree without talking."""
+    rng = np.random.default_rng([cfg.seed, i])
+    el = rng.uniform(*cfg.obs_sun_el_deg)
+    az = rng.uniform(*cfg.obs_sun_az_deg)
+    sun = Sun(float(el), float(paper_to_compass_az(az) if cfg.az_convention == "martian" else az % 360.0))
+    cam = cfg.camera
+    b = r.bounds
+    for _ in range(MAX_POSE_TRIES):
+        alt = rng.uniform(*cfg.altitude_m)
+        yaw, pitch, roll = (rng.uniform(*cfg.yaw_deg), rng.uniform(*cfg.pitch_deg), rng.uniform(*cfg.roll_deg))
+        # the footprint's inscribed half-width at nadir: centres closer than that to an edge never fit
+        a = alt * min(cam.width, cam.height) / (2.0 * max(cam.fx, cam.fy))
+        if 2 * a >= min(b[2] - b[0], b[3] - b[1]):
+            continue
+        x, y = rng.uniform(b[0] + a, b[2] - a), rng.uniform(b[1] + a, b[3] - a)
+        try:
+            pose = r.pose(x, y, alt, yaw, pitch, roll)
+        except UserError:  # no terrain under (x, y)
+            continue
+        if r.footprint_inside(cam, pose):
+            return pose, sun
+    raise UserError(f"observation {i}: no pose with its footprint inside the site in {MAX_POSE_TRIES} tries; "
+                    "lower altitude_m or pitch_deg, or use a larger site")
+
+
+def render_dataset(out: str | os.PathLike, cfg: DatasetConfig, shard: str | None = None,
+                   show_progress: bool = True) -> dict:
+    """Render this shard's share of the dataset's maps and observations into `out`, skipping what the
+    manifest already lists (so a rerun resumes). Returns a summary."""
+    k, n = parse_shard(shard)
+    s = load_site(cfg.site)
+    r = SiteRenderer(s, cfg.render)
+    grid = r.map_grid(cfg.map_region, cfg.map_res_m)
+    items = [("maps/" + name, "map", sun) for name, sun in map_suns(cfg)]
+    items += [(f"queries/obs_{i:06d}", "obs", i) for i in range(cfg.observations)]
+    mine = items[k::n]
+    out = Path(out)
+    manifest = Manifest(out, f"{k}/{n}", meta={"site": s.name, "site_folder": str(s.folder),
+                                                   "config": cfg.to_dict(), "shards": n})
+    done = set(manifest.merge()["items"]) if (out / "manifest.d").exists() else set()
+    todo = [it for it in mine if it[0] not in done]
+    # poses first: a config no pose fits fails before anything renders
+    poses = {i: sample_observation(r, cfg, i) for key, kind, i in todo if kind == "obs"}
+    r.start()
+    cam = cfg.camera
+    weight = {"map": grid.width * grid.height, "obs": cam.width * cam.height}
+    with _progress(show_progress) as bar:
+        task = bar.add_task(f"shard {k}/{n}", total=sum(weight[kind] for _, kind, _ in todo) or 1)
+        for key, kind, spec in todo:
+            name = key.split("/", 1)[1]
+            if kind == "map":
+                result = r.render_map(spec, grid, cfg.tile_px)
+                paths = write_map(out, name, r, spec, result, cfg.bits)
+                entry = {"kind": "map", "sun": spec.to_dict()}
+            else:
+                pose, sun = poses[spec]
+                result = r.render_observation(sun, cam, pose)
+                paths = write_observation(out, name, r, sun, cam, pose, result, cfg.bits)
+                entry = {"kind": "observation", "sun": sun.to_dict(), "altitude_agl": pose.altitude_agl}
+            manifest.add(key, {**entry, "files": [str(p.relative_to(out)) for p in paths]})
+            bar.advance(task, weight[kind])
+    return {"shard": [k, n], "assigned": len(mine), "rendered": len(todo), "skipped": len(mine) - len(todo),
+            "complete": manifest.merge()["count"], "total": len(items), "out": str(out)}

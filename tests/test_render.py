@@ -1,0 +1,381 @@
+"""MARTIAN renders of sites (martian_cli.render, `mars-mbl render`): small real Cycles renders."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from martian_cli.blender import RenderSettings
+from martian_cli.errors import UserError
+from martian_cli.frames import MARS_RADIUS_M, Grid, MarsCRS, PinholeCamera
+from martian_cli.geotiff import Raster, read_geotiff
+from martian_cli.render import (
+    MapRequest,
+    ObservationRequest,
+    SiteRenderer,
+    coarser_spacing,
+    dataset_config,
+    make_sun,
+    map_suns,
+    mesh_spacing,
+    render,
+    sample_lattice,
+)
+from martian_cli.site import sample_bilinear, sample_pixels, write_site
+from mbl.cli import app
+
+LAT, LON = 18.4, 77.45
+CAM = PinholeCamera.from_lens(96, 72, 32.0, 80.0)  # f = 38.4 px
+FAST = RenderSettings(samples=4, device="cpu")
+
+
+def _grid(size_m: float, res: float) -> Grid:
+    crs = MarsCRS(lat_ts_deg=LAT, lon0_deg=LON)
+    n = int(round(size_m / res))
+    return Grid(-size_m / 2, MARS_RADIUS_M * math.radians(LAT) + size_m / 2, res, n, n, crs)
+
+
+def _centres(g: Grid):
+    x, _ = g.pixel_to_world(np.arange(g.width), 0)
+    _, y = g.pixel_to_world(0, np.arange(g.height))
+    return np.meshgrid(x, y)
+
+
+def hills(x, y, y_mid):
+    return -2500.0 + 3.0 * np.sin(x / 9.0) * np.cos((y - y_mid) / 7.0) + 0.05 * x
+
+
+MARKER = (5.125, -3.125)  # east, north of the site centre: the centre of an ortho pixel
+
+
+@pytest.fixture(scope="module")
+def dtm_site(tmp_path_factory):
+    """64 m, DTM only (1 m posts of smooth hills) and a 0.25 m ortho with one bright marker pixel."""
+    gd, go = _grid(64.0, 1.0), _grid(64.0, 0.25)
+    y_mid = go.center[1]
+    X, Y = _centres(gd)
+    dtm = hills(X, Y, y_mid).astype(np.float32)
+    dtm[40:42, 10:12] = np.nan  # a no-data hole
+    ortho = np.full(go.shape, 40, np.uint8)
+    c, r = go.world_to_pixel(go.center[0] + MARKER[0], y_mid + MARKER[1])
+    ortho[int(round(r)), int(round(c))] = 255
+    return write_site(tmp_path_factory.mktemp("dtm_site"), "hills", LAT, LON,
+                      {"dtm": Raster(dtm, gd), "ortho": Raster(ortho, go)}, {"generator": "test"})
+
+
+PILLAR = (6.0, -4.0, 5.0)  # centre east, north of the site centre and height, metres; 2 m x 2 m
+
+
+@pytest.fixture(scope="module")
+def pillar_site(tmp_path_factory):
+    """48 m of flat ground with one pillar in the true surface (the DTM is flat: products miss it)."""
+    gt, gd = _grid(48.0, 0.25), _grid(48.0, 1.0)
+    cx, cy = gt.center
+    X, Y = _centres(gt)
+    surface = np.full(gt.shape, -2500.0, np.float32)
+    surface[(np.abs(X - cx - PILLAR[0]) < 1.0) & (np.abs(Y - cy - PILLAR[1]) < 1.0)] += PILLAR[2]
+    layers = {"dtm": Raster(np.full(gd.shape, -2500.0, np.float32), gd),
+              "ortho": Raster(np.full(gt.shape, 100, np.uint8), gt),
+              "truth_surface": Raster(surface, gt), "truth_albedo": Raster(np.full(gt.shape, 0.25, np.float32), gt)}
+    return write_site(tmp_path_factory.mktemp("pillar_site"), "pillar", LAT, LON, layers, {"generator": "test"})
+
+
+@pytest.fixture
+def cli():
+    runner = CliRunner()
+    return lambda *args, **kw: runner.invoke(app, ["render", *map(str, args)], **kw)
+
+
+# ------------------------------------------------------------------------------------- geometry
+
+def test_map_depth_and_georeferencing_give_back_elevation(dtm_site, tmp_path):
+    import rasterio
+
+    written = render(tmp_path, dtm_site.folder, {"el": 40, "az": 200}, FAST, MapRequest(res=0.5), None,
+                     show_progress=False)
+    assert [p.name for p in written] == ["map.tif", "map_depth.tif", "map_truth_depth.tif", "map.json"]
+    meta = json.loads((tmp_path / "maps" / "map.json").read_text())
+    z_top = meta["z_top"]
+    dtm = dtm_site.dtm()
+    for layer in ("map_depth", "map_truth_depth"):
+        r = read_geotiff(tmp_path / "maps" / f"{layer}.tif")
+        X, Y = _centres(r.grid)
+        elevation = z_top - r.data
+        expected = sample_bilinear(dtm, X, Y)
+        ok = np.isfinite(expected) & np.isfinite(elevation)
+        assert ok.mean() > 0.95
+        assert np.max(np.abs(elevation[ok] - expected[ok])) < 0.05, layer
+    with rasterio.open(tmp_path / "maps" / "map.tif") as ds:  # GDAL reads the georeferencing
+        g = read_geotiff(tmp_path / "maps" / "map.tif").grid
+        assert ds.dtypes[0] == "uint8" and (ds.width, ds.height) == (128, 128)
+        assert ds.transform.a == pytest.approx(0.5) and ds.transform.c == pytest.approx(g.x0)
+        assert ds.transform.f == pytest.approx(g.y0)
+    assert g.x0 == pytest.approx(dtm.grid.x0) and g.y0 == pytest.approx(dtm.grid.y0)
+    assert meta["surfaces"]["depth"].startswith("dtm") and meta["grid"]["res"] == 0.5
+
+
+def test_observation_depth_and_marker_match_the_camera_model(dtm_site, tmp_path):
+    cx, cy = dtm_site.dtm().grid.center
+    obs = ObservationRequest("tilted", cx + 2.0, cy - 1.0, 10.0, yaw=35.0, pitch=10.0, roll=4.0, camera=CAM)
+    render(tmp_path, dtm_site.folder, {"el": 50, "az": 100}, RenderSettings(samples=16, device="cpu"), None, obs,
+           show_progress=False)
+    meta = json.loads((tmp_path / "queries" / "tilted.json").read_text())
+    cam = PinholeCamera.from_dict(meta["camera"])
+    assert meta["camera"]["model"] == "pinhole" and meta["altitude_agl"] == 10.0
+    R, C = np.array(meta["R_world_from_cam"]), np.array(meta["center_world"])
+    depth = np.load(tmp_path / "queries" / "tilted_depth.npz")["depth"]
+    assert depth.dtype == np.float32 and depth.shape == (72, 96)
+    # DTM posts projected with K and the pose land where the rendered depth says they are
+    dtm = dtm_site.dtm()
+    X, Y = _centres(dtm.grid)
+    pts = np.stack([X.ravel(), Y.ravel(), dtm.data.ravel()], 1)
+    pts = pts[np.isfinite(pts[:, 2])]
+    uv, zc = cam.project(R, C, pts)
+    inside = (uv[:, 0] > 1) & (uv[:, 0] < cam.width - 2) & (uv[:, 1] > 1) & (uv[:, 1] < cam.height - 2) & (zc > 0)
+    rendered = sample_pixels(depth, uv[inside, 0], uv[inside, 1])
+    ok = np.isfinite(rendered)
+    assert ok.sum() > 300
+    assert np.max(np.abs(rendered[ok] - zc[inside][ok])) < 0.05
+    # the ortho's marker pixel, a known 3-D point on the terrain, appears at its projection
+    mx, my = cx + MARKER[0], cy + MARKER[1]
+    uv, _ = cam.project(R, C, np.array([[mx, my, float(sample_bilinear(dtm, mx, my))]]))
+    u, v = uv[0]
+    img = cv2.imread(str(tmp_path / "queries" / "tilted.png"), cv2.IMREAD_UNCHANGED).astype(np.float64)
+    u0, v0 = int(round(u)), int(round(v))
+    win = img[v0 - 4:v0 + 5, u0 - 4:u0 + 5]
+    w = np.clip(win - 1.5 * np.median(win), 0, None)
+    vv, uu = np.mgrid[v0 - 4:v0 + 5, u0 - 4:u0 + 5]
+    assert math.hypot((w * uu).sum() / w.sum() - u, (w * vv).sum() / w.sum() - v) < 0.5
+
+
+def _shadow(folder, tmp_path, el, az):
+    out = tmp_path / f"el{el}"
+    render(out, folder, {"el": el, "az": az}, FAST, MapRequest(), None, show_progress=False)
+    m = read_geotiff(out / "maps" / "map.tif")
+    X, Y = _centres(m.grid)
+    cx, cy = m.grid.center
+    dx, dy = X - cx - PILLAR[0], Y - cy - PILLAR[1]
+    pillar = (np.abs(dx) < 1.3) & (np.abs(dy) < 1.3)
+    img = m.data.astype(np.float64)
+    dark = (img < 0.5 * np.median(img)) & ~pillar
+    return dx[dark], dy[dark]
+
+
+def test_pillar_shadow_points_away_from_the_sun_and_lengthens_as_it_sets(pillar_site, tmp_path):
+    az = 120.0
+    lengths = {}
+    for el in (30.0, 20.0):
+        dx, dy = _shadow(pillar_site.folder, tmp_path, el, az)
+        assert dx.size > 50
+        direction = math.degrees(math.atan2(dx.mean(), dy.mean())) % 360.0  # compass, of the shadow centroid
+        assert abs((direction - (az + 180.0) + 180.0) % 360.0 - 180.0) < 1.0
+        u = np.array([math.sin(math.radians(az + 180)), math.cos(math.radians(az + 180))])
+        lengths[el] = float(np.max(dx * u[0] + dy * u[1]))
+        # from the pillar's centre: the shadow of its top edge plus up to half its diagonal
+        assert PILLAR[2] / math.tan(math.radians(el)) < lengths[el] < PILLAR[2] / math.tan(math.radians(el)) + 1.6
+    assert lengths[20.0] > lengths[30.0] + 4.0
+
+
+def test_tiles_join_without_seams(tiny_site):
+    r = SiteRenderer(tiny_site, FAST)
+    sun = make_sun(tiny_site, 25.0, 210.0)
+    grid = r.map_grid(None, 0.5).window(32, 32, 128, 128)
+    whole = r.render_map(sun, grid, tile_px=128)
+    tiled = r.render_map(sun, grid, tile_px=64)
+    assert np.allclose(whole["truth_depth"], tiled["truth_depth"], atol=1e-3, equal_nan=True)
+    for rows in (slice(0, 64), slice(64, 128)):
+        for cols in (slice(0, 64), slice(64, 128)):
+            a, b = whole["radiance"][rows, cols].mean(), tiled["radiance"][rows, cols].mean()
+            assert abs(b / a - 1.0) < 0.02
+
+
+def test_same_pose_and_sun_give_identical_observations(tiny_site, tmp_path):
+    obs = ObservationRequest(altitude_agl=25.0, yaw=20.0, camera=CAM)
+    for run in ("a", "b"):
+        render(tmp_path / run, tiny_site.folder, {"el": 35, "az": 80}, FAST, None, obs, show_progress=False)
+    q = "queries/obs_0000"
+    assert (tmp_path / "a" / f"{q}.png").read_bytes() == (tmp_path / "b" / f"{q}.png").read_bytes()
+    da, db = (np.load(tmp_path / run / f"{q}_depth.npz")["depth"] for run in "ab")
+    assert np.array_equal(da, db, equal_nan=True)
+
+
+# ------------------------------------------------------------------------------------ sampling
+
+def test_lattice_keeps_source_samples_and_upsamples_smoothly(dtm_site):
+    dtm = dtm_site.dtm()
+    b = dtm.grid.bounds
+    same = sample_lattice(dtm, b, 1.0)
+    assert np.array_equal(same.z[1:-1, 1:-1][np.isfinite(dtm.data)], dtm.data[np.isfinite(dtm.data)])
+    fine = sample_lattice(dtm, b, mesh_spacing(1.0, 0.3))
+    assert fine.spacing == pytest.approx(0.25)
+    xs = fine.x0 + np.arange(fine.z.shape[1]) * fine.spacing
+    ys = fine.y0 - np.arange(fine.z.shape[0]) * fine.spacing
+    X, Y = np.meshgrid(xs, ys)
+    truth = hills(X, Y, dtm.grid.center[1])
+    col, row = dtm.grid.world_to_pixel(X, Y)
+    near_hole = (np.abs(row - 40.5) < 4) & (np.abs(col - 10.5) < 4)  # hole filling bends the spline there
+    ok = np.isfinite(fine.z) & ~near_hole & (col > 2) & (row > 2) & (col < 61) & (row < 61)
+    assert np.max(np.abs(fine.z[ok] - truth[ok])) < 0.02  # cubic through 1 m posts
+    assert np.isnan(fine.z).any()  # the hole stays open
+    assert mesh_spacing(0.25, 0.8) == pytest.approx(0.75)
+    steps = [0.0625]
+    while steps[-1] < 0.75:
+        steps.append(coarser_spacing(0.25, steps[-1]))
+    assert steps == pytest.approx([0.0625, 0.25 / 3, 0.125, 0.25, 0.5, 0.75])
+
+
+def test_sun_from_a_time_uses_mars24_and_the_heliocentric_distance(tiny_site):
+    from martian_cli.sun import solar_irradiance_w_m2, sun_for
+
+    lat, lon = tiny_site.center_latlon
+    s = make_sun(tiny_site, date="2031-05-10", lmst="15:00")
+    ref = sun_for(lat, lon, date="2031-05-10", lmst="15:00")
+    assert s.elevation_deg == pytest.approx(ref.elevation_deg) and s.azimuth_deg == pytest.approx(ref.azimuth_deg)
+    assert s.irradiance_w_m2 == pytest.approx(solar_irradiance_w_m2(ref.utc)) != 590.0
+    assert s.to_dict()["lmst"] == "15:00:00"
+    with pytest.raises(UserError, match="below the horizon"):
+        make_sun(tiny_site, date="2031-05-10", lmst="01:00")
+    assert make_sun(None, 10.0, 90.0, az_convention="martian").azimuth_deg == 0.0
+    assert make_sun(None, 10.0, 0.0, az_convention="martian").azimuth_deg == 90.0
+
+
+# ----------------------------------------------------------------------------------------- CLI
+
+def test_cli_renders_map_and_observation(cli, tiny_site, tmp_path):
+    res = cli("--el", 10, "--az", 180, "--site", tiny_site.folder, "--out", tmp_path, "--res", 2, "--alt", 30,
+              "--size", "96x72", "--samples", 2, "--bits", 16)
+    assert res.exit_code == 0, res.output
+    names = {"maps/map.tif", "maps/map_depth.tif", "maps/map_truth_depth.tif", "maps/map.json",
+             "queries/obs_0000.png", "queries/obs_0000_depth.npz", "queries/obs_0000.json"}
+    assert {str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*") if p.is_file()} == names
+    for n in names:
+        assert n in res.stdout
+    q = json.loads((tmp_path / "queries" / "obs_0000.json").read_text())
+    assert set(q["camera"]) == {"model", "width", "height", "fx", "fy", "cx", "cy"}
+    assert q["site"] == tiny_site.name and q["altitude_agl"] == 30.0
+    assert q["center_world"][:2] == pytest.approx(list(tiny_site.dtm().grid.center))
+    assert np.allclose(q["R_world_from_cam"], [[1, 0, 0], [0, -1, 0], [0, 0, -1]])  # nadir, north up
+    assert q["sun"]["elevation_deg"] == 10.0 and q["sun"]["azimuth_deg"] == 180.0
+    m = json.loads((tmp_path / "maps" / "map.json").read_text())
+    assert m["surfaces"]["image"] == "truth_surface" and "z_top - depth" in m["depth_definition"]
+    assert cv2.imread(str(tmp_path / "queries" / "obs_0000.png"), cv2.IMREAD_UNCHANGED).dtype == np.uint16
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--el", 10, "--az", 0, "--engine", "eevee"], "unknown engine"),
+    (["--el", -1, "--az", 0], "outside 0..90"),
+    (["--el", 95, "--az", 0], "outside 0..90"),
+    (["--el", 10, "--az", 0, "--alt", -5], "below the terrain"),
+    (["--el", 10, "--az", 0, "--alt", 400], "footprint"),
+    (["--el", 10, "--az", 0, "--xy", "0,0"], "no terrain under the camera"),
+    (["--el", 10, "--az", 0, "--pitch", 70], "horizon"),
+    (["--el", 10], "--el and --az"),
+    (["--el", 10, "--az", 0, "--region", "0,0,1,1"], "leaves the site"),
+])
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(cli, tiny_site, tmp_path, args, message):
+    res = cli(*args, "--site", tiny_site.folder, "--out", tmp_path / "out")
+    assert res.exit_code == 2
+    assert message in res.output and len(res.output.strip().splitlines()) == 1, res.output
+    assert not (tmp_path / "out").exists()
+
+
+def test_missing_site_is_one_line(cli, tmp_path):
+    res = cli("--el", 10, "--az", 0, "--site", tmp_path / "nowhere", "--out", tmp_path / "out")
+    assert res.exit_code == 2 and "not a site folder" in res.output
+    assert not (tmp_path / "out").exists()
+
+
+# ------------------------------------------------------------------------------------- datasets
+
+DATASET_TOML = """
+seed = 3
+[observations]
+count = 3
+altitude_m = [15, 30]
+pitch_deg = [0, 8]
+sun_el_deg = [20, 60]
+sun_az_deg = [0, 360]
+camera = {width = 64, height = 48, focal_mm = 32, sensor_mm = 80}
+[maps]
+sun_el_deg = [30, 90]
+sun_az_deg = [0, 180]
+res_m = 4.0
+[render]
+samples = 2
+"""
+
+
+@pytest.fixture
+def dataset_cfg(tmp_path, tiny_site):
+    p = tmp_path / "dataset.toml"
+    p.write_text(f'site = "{tiny_site.folder}"\n' + DATASET_TOML)
+    return p
+
+
+def test_dataset_shards_are_disjoint_deterministic_and_resumable(cli, dataset_cfg, tmp_path):
+    shared = tmp_path / "shared"
+    for k in (0, 1):
+        res = cli("dataset", "--config", dataset_cfg, "--out", shared, "--shard", f"{k}/2")
+        assert res.exit_code == 0, res.output
+    manifest = json.loads((shared / "manifest.json").read_text())
+    assert manifest["count"] == 6  # 3 maps (30/0, 30/180, 90) + 3 observations
+    shard_items = [set(json.loads(p.read_text())["items"]) for p in sorted((shared / "manifest.d").glob("*.json"))]
+    assert len(shard_items) == 2 and not shard_items[0] & shard_items[1]
+    for entry in manifest["items"].values():
+        assert all((shared / f).is_file() for f in entry["files"])
+    again = cli("dataset", "--config", dataset_cfg, "--out", shared, "--shard", "0/2")
+    assert "rendered 0" in again.output
+    # one process, same seed: the same poses, suns and pixels as the two shards together
+    single = tmp_path / "single"
+    assert cli("dataset", "--config", dataset_cfg, "--out", single).exit_code == 0
+    for i in range(3):
+        a, b = (json.loads((d / "queries" / f"obs_{i:06d}.json").read_text()) for d in (shared, single))
+        assert a["center_world"] == b["center_world"] and a["sun"] == b["sun"]
+        assert 15.0 <= a["altitude_agl"] <= 30.0 and 0.0 <= a["pitch_deg"] <= 8.0
+        assert (shared / "queries" / f"obs_{i:06d}.png").read_bytes() == (single / "queries" / f"obs_{i:06d}.png").read_bytes()
+    assert {p.name for p in (single / "maps").glob("*.json")} == {"map_el30_az0.json", "map_el30_az180.json", "map_el90_az0.json"}
+
+
+def test_dataset_shard_auto_reads_the_slurm_array(cli, dataset_cfg, tmp_path):
+    res = cli("dataset", "--config", dataset_cfg, "--out", tmp_path / "d", "--shard", "auto", "--n-obs", 1,
+              "--map-el", "90", env={"SLURM_ARRAY_TASK_ID": "1", "SLURM_ARRAY_TASK_COUNT": "2"})
+    assert res.exit_code == 0, res.output
+    assert "shard 1/2" in res.output
+    assert list(json.loads((tmp_path / "d" / "manifest.json").read_text())["items"]) == ["queries/obs_000000"]
+
+
+def test_dataset_config_checks(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[observations]\ncounts = 3\n")
+    with pytest.raises(UserError, match="unknown key 'counts'"):
+        dataset_config(bad)
+    with pytest.raises(UserError, match="lo <= hi"):
+        dataset_config(altitude_m=(100.0, 50.0))
+    with pytest.raises(UserError, match="outside 0..90"):
+        dataset_config(map_sun_el_deg=(30.0, 95.0))
+    cfg = dataset_config(map_sun_el_deg=(30.0, 90.0), map_sun_az_deg=(0.0, 22.5, 45.0), az_convention="martian")
+    names = [n for n, _ in map_suns(cfg)]
+    assert names == ["map_el30_az90", "map_el30_az67.5", "map_el30_az45", "map_el90_az90"]
+
+
+def test_default_site_pose_is_nadir_at_100m_over_the_centre(tiny_site):
+    r = SiteRenderer(tiny_site)
+    p = r.pose()
+    assert p.altitude_agl == 100.0 == ObservationRequest().altitude_agl
+    assert p.center_world[:2] == pytest.approx(list(tiny_site.dtm().grid.center))
+    assert np.allclose(p.R_world_from_cam, np.diag([1.0, -1.0, -1.0]))
+
+
+def test_vertex_budget_coarsens_the_mesh(tiny_site):
+    cam = PinholeCamera.from_lens(64, 48, 32.0, 80.0)
+    pose = SiteRenderer(tiny_site, FAST).pose(altitude_agl=20.0)
+    fine = SiteRenderer(tiny_site, FAST).render_observation(make_sun(None, 40, 180), cam, pose)
+    small = SiteRenderer(tiny_site, FAST, max_vertices=20_000).render_observation(make_sun(None, 40, 180), cam, pose)
+    assert small["mesh_spacing_m"] > fine["mesh_spacing_m"]
+    ok = np.isfinite(small["depth"]) & np.isfinite(fine["depth"])
+    assert ok.mean() > 0.9 and np.median(np.abs(small["depth"] - fine["depth"])[ok]) < 0.2
