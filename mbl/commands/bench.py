@@ -1,11 +1,122 @@
-"""`mars-mbl bench` (issue #8): not built yet."""
+"""`mars-mbl bench accuracy | speed | merge`: the paper's experiments and runtime, tables and plots."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional
 
 import typer
 
-from .common import not_built
+from martian_cli.errors import UserError
+
+from .common import console, out, parse_size, user_errors
+
+
+def _csv(text: str | None) -> list[str] | None:
+    return None if text is None else [v.strip() for v in text.split(",") if v.strip()]
+
+
+def _weights(items: list[str]) -> dict[str, str]:
+    pairs = {}
+    for item in items:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            raise UserError(f"--weights {item!r}: expected MATCHER=CHECKPOINT, e.g. geoloftr=ckpt.pt")
+        pairs[name.strip()] = path.strip()
+    return pairs
 
 
 def register(app: typer.Typer) -> None:
-    @app.command("bench", help="Not built yet (issue #8).", context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
-    def _cmd(ctx: typer.Context):
-        not_built("bench", 8)
+    from mbl.bench.experiments import EXPERIMENTS, PROTOCOLS
+    from mbl.matchers import MATCHERS
+
+    bench = typer.Typer(help="Benchmarks: the paper's accuracy experiments (`accuracy`), runtime (`speed`), "
+                        "merging shards (`merge`).", no_args_is_help=True)
+    app.add_typer(bench, name="bench")
+
+    @bench.command("accuracy")
+    @user_errors
+    def accuracy_cmd(
+        experiment: str = typer.Option(..., "--experiment", help=f"One of {', '.join(EXPERIMENTS)}. Azimuths in "
+                                       "the definitions are the paper's (counterclockwise from east)."),
+        matchers: Optional[str] = typer.Option(None, "--matchers", help=f"Comma-separated, from {', '.join(MATCHERS)}; "
+                                               "default: every one that can run here (loftr/geoloftr need weights)."),
+        weights: List[str] = typer.Option([], "--weights", help="MATCHER=CHECKPOINT for loftr/geoloftr (repeat the "
+                                          "option for both); default: the shipped checkpoint."),
+        queries: Optional[int] = typer.Option(None, "--queries", help="Queries per condition (a count); default: "
+                                              + ", ".join(f"{k} {p.queries}" for k, p in PROTOCOLS.items()) + "."),
+        protocol: str = typer.Option("small", "--protocol", help="small: 576 m site, 6 queries, under an hour per "
+                                     "experiment on 2 CPU cores; paper: 2048 m site, the paper's 500 queries per "
+                                     "condition, each with a whole 1 km^2 search area, for a bigger machine (shard it)."),
+        conditions: Optional[str] = typer.Option(None, "--conditions", help="Comma-separated condition keys (e.g. "
+                                                 "el2,el40 or az0,az180); default: all."),
+        shard: Optional[str] = typer.Option(None, "--shard", help="K/N (0-based) or auto (SLURM/Kubernetes index): "
+                                            "run the K-th of N blocks; then `mars-mbl bench merge`."),
+        render_only: bool = typer.Option(False, "--render-only", help="Only render this shard's share of the maps "
+                                         "and queries (run it for every shard first to render nothing twice)."),
+        threads: Optional[int] = typer.Option(None, "--threads", help="PyTorch CPU threads (a count); default: "
+                                              "PyTorch's."),
+        out_dir: Path = typer.Option(Path("results"), "--out", help="Results folder: OUT/EXPERIMENT/ (errors.csv, "
+                                     "summary.md, PNGs), renders cached in OUT/renders/."),
+    ):
+        """Run (or resume) one experiment: render what it needs, localize every query with every matcher."""
+        from mbl.bench.accuracy import run_accuracy
+
+        res = run_accuracy(experiment, out_dir, matchers=_csv(matchers), weights=_weights(weights), queries=queries,
+                           protocol=protocol, conditions=_csv(conditions), shard=shard, render_only=render_only,
+                           threads=threads)
+        if render_only:
+            console.print(f"rendered {res['rendered']} items into {res['folder']}", highlight=False)
+        elif res["report"] is None:
+            console.print(f"{res['rows']} new rows in {res['folder']}/rows; when every shard is done run "
+                          f"`mars-mbl bench merge {res['folder']}`", highlight=False)
+        else:
+            rep = res["report"]
+            out.print(Path(rep["summary"]).read_text(), highlight=False, markup=False)
+            console.print(f"wrote {rep['summary']}, {rep['errors']} ({rep['rows']} of {rep['expected_rows']} rows) "
+                          f"and {len(rep['plots'])} plots", highlight=False)
+
+    @bench.command("speed")
+    @user_errors
+    def speed_cmd(
+        configs: str = typer.Option("full", "--configs", help="Comma-separated model configs (full: the paper's "
+                                    "sizes; compact: the shipped model; tiny)."),
+        size: str = typer.Option("640x480", "--size", help="Query and resized window size WIDTHxHEIGHT, pixels."),
+        repeats: int = typer.Option(5, "--repeats", help="Timed runs per measurement (a count); the median is "
+                                    "reported."),
+        warmup: int = typer.Option(1, "--warmup", help="Untimed runs first (a count)."),
+        grid_repeats: int = typer.Option(1, "--grid-repeats", help="Timed runs of the whole window grid (a count; "
+                                         "0 skips it)."),
+        naive_grid: bool = typer.Option(True, "--naive-grid/--no-naive-grid", help="Also time one naive forward "
+                                        "call per window over the grid (the slowest part on a CPU)."),
+        search_size: float = typer.Option(1000.0, "--search-size", help="Side of the square search area whose "
+                                          "windows make the grid, metres."),
+        device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
+        weights: List[str] = typer.Option([], "--weights", help="loftr=CKPT and/or geoloftr=CKPT: time trained "
+                                          "checkpoints instead of random weights."),
+        threads: Optional[int] = typer.Option(None, "--threads", help="PyTorch CPU threads (a count)."),
+        out_dir: Path = typer.Option(Path("results/speed"), "--out", help="Folder for speed.json and speed.md."),
+    ):
+        """Time LoFTR and Geo-LoFTR per window and per query (naive vs cached map side), with peak memory."""
+        from mbl.bench.speed import SpeedConfig, run_speed
+
+        cfg = SpeedConfig(configs=tuple(_csv(configs) or ()), size=parse_size(size, "--size", 8), repeats=repeats,
+                          warmup=warmup, grid_repeats=grid_repeats, naive_grid=naive_grid, device=device,
+                          search_size_m=search_size, weights=_weights(weights))
+        run_speed(out_dir, cfg, threads=threads)
+        out.print((out_dir / "speed.md").read_text(), highlight=False, markup=False)
+        console.print(f"wrote {out_dir / 'speed.json'} and {out_dir / 'speed.md'}", highlight=False)
+
+    @bench.command("merge")
+    @user_errors
+    def merge_cmd(
+        folders: List[Path] = typer.Argument(..., help="Results folders of one experiment (OUT/EXPERIMENT), e.g. "
+                                             "the shards' copies."),
+        into: Optional[Path] = typer.Option(None, "--into", help="Folder to merge into; default: the first."),
+    ):
+        """Merge shards' rows of one experiment and configuration, then write errors.csv, summary.md, plots."""
+        from mbl.bench.merge import merge_results
+
+        rep = merge_results(folders, into)
+        console.print(f"wrote {rep['summary']}, {rep['errors']} ({rep['rows']} of {rep['expected_rows']} rows) and "
+                      f"{len(rep['plots'])} plots", highlight=False)

@@ -1,0 +1,417 @@
+"""`mars-mbl bench accuracy`: render what an experiment needs, localize every query with every matcher.
+
+    results/
+      renders/site100-512m-<hash>/   site, maps/, queries/ (shared by experiments with the same renders)
+      <experiment>/config.json       what the rows were made with; a different configuration is refused
+      <experiment>/rows/K-of-N.jsonl one line per (condition, query, matcher), appended as they finish
+      <experiment>/errors.csv, summary.md, *.png   written by `write_report` (and `bench merge`)
+
+Everything resumes: renders are listed in the render folder's manifest when complete, rows are keyed by
+(condition, query, matcher) and skipped when present. Shard K/N takes the K-th contiguous block of the
+(condition, query) units in condition order, so a shard needs few maps; `render_only` renders the
+K-th share of everything instead, so shards can render first and localize after without duplicates.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+from martian_cli.errors import UserError
+from martian_cli.fileio import Manifest, parse_shard, read_json, write_json
+
+from .experiments import (
+    JEZERO_LAT,
+    JEZERO_LON,
+    MARTIAN_DAY_MAP_LMST,
+    Condition,
+    Experiment,
+    Protocol,
+    SunSpec,
+    get_experiment,
+    get_protocol,
+    lmst_sun,
+)
+
+POSE_STREAM = 8  # the poses' random stream, apart from the site generator's own
+GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
+MAX_POSE_TRIES = 4000
+FEATURE_MEMORY_BYTES = 4 << 30  # one map's window features per matcher (30 full-size LoFTR windows ~1.3 GB)
+
+ROW_FIELDS = ("experiment", "condition", "query", "matcher", "status", "error_m", "error_xy_m", "error_z_m",
+              "rotation_error_deg", "num_inliers", "num_matches", "runtime_s", "altitude_m",
+              "query_sun_el_deg", "query_sun_az_deg", "query_sun_paper_az_deg", "query_lmst", "map",
+              "map_sun_el_deg", "map_sun_az_deg", "map_sun_paper_az_deg", "reason", "weights")
+
+
+# ------------------------------------------------------------------------------------------- renders
+
+def render_spec(protocol: Protocol) -> dict:
+    """Everything the renders depend on (not the query count: pose i depends only on the seed and i)."""
+    return {
+        "site": {"generator": "martian_cli.synth.synth_site", "seed": protocol.site_seed,
+                 "size_m": protocol.site_size_m, "center_lat": JEZERO_LAT, "center_lon": JEZERO_LON,
+                 "bake_sun": lmst_sun(MARTIAN_DAY_MAP_LMST).to_dict()},
+        "camera": protocol.camera.to_dict(),
+        "altitude_m": list(protocol.altitude_m),
+        "map_res_m": protocol.map_res_m,
+        "render": dataclasses.asdict(protocol.render),
+        "poses": "nadir, north-up; altitude i = lo + frac(0.5 + i * golden) * (hi - lo); x, y uniform "
+                 "where the footprint fits, pose_margin_m inside the site",
+        "pose_margin_m": protocol.pose_margin_m,
+    }
+
+
+class BenchRenders:
+    """The benchmark site and its renders: maps per sun, queries per (sun, index); cached, resumable.
+
+    The site is synthetic with a benchmark seed (100+, never trained on), centred on Jezero, with its
+    ortho baked at the paper's HiRISE-like 15:00 LMST sun. Maps cover the whole site.
+    """
+
+    def __init__(self, root: str | os.PathLike, protocol: Protocol):
+        self.protocol = protocol
+        self.spec = render_spec(protocol)
+        digest = hashlib.sha256(json.dumps(self.spec, sort_keys=True).encode()).hexdigest()[:10]
+        self.folder = Path(root) / f"site{protocol.site_seed}-{protocol.site_size_m:g}m-{digest}"
+        self._renderer = None
+
+    def site(self):
+        from martian_cli.site import load_site
+        from martian_cli.synth import synth_site
+
+        folder = self.folder / "site"
+        if not (folder / "site.json").exists():
+            write_json(self.folder / "render.json", self.spec)  # what the folder holds, for people
+            bake = lmst_sun(MARTIAN_DAY_MAP_LMST)
+            synth_site(folder, seed=self.protocol.site_seed, size_m=self.protocol.site_size_m,
+                       bake_sun=(bake.elevation_deg, bake.azimuth_deg), center_lat=JEZERO_LAT,
+                       center_lon=JEZERO_LON, name=f"bench-seed{self.protocol.site_seed}")
+        return load_site(folder)
+
+    def renderer(self):
+        if self._renderer is None:
+            from martian_cli.render import SiteRenderer
+
+            self._renderer = SiteRenderer(self.site(), self.protocol.render)
+        return self._renderer
+
+    @staticmethod
+    def map_name(sun: SunSpec) -> str:
+        return f"map_{sun.key}"
+
+    @staticmethod
+    def query_id(sun: SunSpec, i: int) -> str:
+        return f"{sun.key}_q{i:05d}"
+
+    def map_path(self, sun: SunSpec) -> Path:
+        return self.folder / "maps" / f"{self.map_name(sun)}.tif"
+
+    def query_path(self, sun: SunSpec, i: int) -> Path:
+        return self.folder / "queries" / f"{self.query_id(sun, i)}.png"
+
+    def pose(self, i: int):
+        """Query pose i: nadir, north-up, at a low-discrepancy altitude (any first n spread evenly)."""
+        p, r = self.protocol, self.renderer()
+        cam = p.camera
+        lo, hi = p.altitude_m
+        alt = lo + ((0.5 + i * GOLDEN) % 1.0) * (hi - lo)
+        rng = np.random.default_rng([p.site_seed, POSE_STREAM, i])
+        b = r.bounds
+        a = alt * min(cam.width, cam.height) / (2.0 * max(cam.fx, cam.fy))  # inscribed half-footprint
+        a = max(a, p.pose_margin_m)
+        if 2 * a < min(b[2] - b[0], b[3] - b[1]):
+            for _ in range(MAX_POSE_TRIES):
+                try:
+                    pose = r.pose(rng.uniform(b[0] + a, b[2] - a), rng.uniform(b[1] + a, b[3] - a), alt)
+                except UserError:  # no terrain under (x, y)
+                    continue
+                if r.footprint_inside(cam, pose):
+                    return pose
+        raise UserError(f"query {i}: no pose at {alt:.0f} m above ground has its footprint inside the "
+                        f"{p.site_size_m:g} m site; lower the altitude range or use a larger site")
+
+    def ensure(self, maps: list[SunSpec], queries: list[tuple[SunSpec, int]], label: str,
+               show_progress: bool = True) -> int:
+        """Render whichever of these maps and queries are not complete yet; returns how many were made."""
+        from martian_cli.render import Sun, write_map, write_observation
+
+        from . import progress_bar
+
+        manifest = Manifest(self.folder, label, meta={"render": self.spec})
+        done = set(manifest.merge()["items"]) if (self.folder / "manifest.d").exists() else set()
+        todo_maps = [s for s in dict.fromkeys(maps) if f"maps/{self.map_name(s)}" not in done]
+        todo_queries = [(s, i) for s, i in dict.fromkeys(queries) if f"queries/{self.query_id(s, i)}" not in done]
+        if not todo_maps and not todo_queries:
+            return 0
+        r = self.renderer()
+        p = self.protocol
+        grid = r.map_grid(None, p.map_res_m)
+        poses = {i: self.pose(i) for i in sorted({i for _, i in todo_queries})}  # fail before rendering
+        cam = p.camera
+
+        def sun_of(s: SunSpec) -> Sun:
+            return Sun(s.elevation_deg, s.azimuth_deg, when={"lmst": s.lmst} if s.lmst else {})
+
+        with progress_bar(show_progress) as bar:
+            task = bar.add_task("rendering maps and queries", total=len(todo_maps) + len(todo_queries))
+            for s in todo_maps:
+                result = r.render_map(sun_of(s), grid)
+                paths = write_map(self.folder, self.map_name(s), r, sun_of(s), result)
+                manifest.add(f"maps/{self.map_name(s)}", {"kind": "map", "sun": s.to_dict(),
+                                                          "files": [str(q.relative_to(self.folder)) for q in paths]})
+                bar.advance(task, 1)
+            for s, i in todo_queries:
+                result = r.render_observation(sun_of(s), cam, poses[i])
+                paths = write_observation(self.folder, self.query_id(s, i), r, sun_of(s), cam, poses[i], result)
+                manifest.add(f"queries/{self.query_id(s, i)}", {
+                    "kind": "observation", "sun": s.to_dict(), "altitude_agl": poses[i].altitude_agl,
+                    "files": [str(q.relative_to(self.folder)) for q in paths]})
+                bar.advance(task, 1)
+        return len(todo_maps) + len(todo_queries)
+
+
+# ------------------------------------------------------------------------------------ configuration
+
+def experiment_config(exp: Experiment, protocol: Protocol, renders: BenchRenders, localize_config) -> dict:
+    """What a results folder's rows depend on, besides the matchers (recorded one by one), as JSON has it."""
+    return json.loads(json.dumps({
+        "experiment": exp.name,
+        "protocol": protocol.to_dict(),
+        "renders": {"folder": renders.folder.name, **renders.spec},
+        "localize": dataclasses.asdict(localize_config),
+        "prior": "true camera position (the paper's search area is centred on the query)",
+        "azimuth_convention": "compass (clockwise from north) in *_az_deg; paper (counterclockwise from east) "
+                              "in *_paper_az_deg",
+    }))
+
+
+def _flat(d, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def describe_difference(old: dict, new: dict, limit: int = 3) -> str:
+    a, b = _flat(old), _flat(new)
+    keys = [k for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+    parts = [f"{k} {a.get(k)!r} -> {b.get(k)!r}" for k in keys[:limit]]
+    return ", ".join(parts) + (f" and {len(keys) - limit} more" if len(keys) > limit else "")
+
+
+def open_results(folder: Path, config: dict, matchers: dict[str, str]) -> None:
+    """Create `folder/config.json`, or check that the rows in the folder were made with this configuration
+    and that each matcher already in it used the same weights; new matchers are added."""
+    path = folder / "config.json"
+    if path.exists() and read_rows(folder):  # a folder without rows has nothing to mix up
+        old = read_json(path)
+        base = {k: v for k, v in old.items() if k != "matchers"}
+        if base != config:
+            raise UserError(f"{folder} holds results of another configuration ({describe_difference(base, config)}); "
+                            "refusing to mix them: use another --out or delete that folder")
+        known = old.get("matchers", {})
+        for name, ident in matchers.items():
+            if name in known and known[name] != ident:
+                raise UserError(f"{folder} holds {name} results made with other weights ({known[name]} vs "
+                                f"{ident}); refusing to mix them: use another --out")
+        matchers = {**known, **matchers}
+    write_json(path, {**config, "matchers": matchers})
+
+
+# -------------------------------------------------------------------------------------------- rows
+
+def row_key(row: dict) -> tuple[str, int, str]:
+    return (row["condition"], int(row["query"]), row["matcher"])
+
+
+def read_rows(folder: Path) -> list[dict]:
+    """All complete rows of a results folder (every shard's file; a torn last line is ignored)."""
+    rows: dict[tuple, dict] = {}
+    for p in sorted((folder / "rows").glob("*.jsonl")):
+        for line in p.read_text().splitlines():
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            rows[row_key(row)] = row
+    return list(rows.values())
+
+
+class RowWriter:
+    """Appends complete lines to rows/<shard>.jsonl; a torn last line (an interrupted write) is cut first."""
+
+    def __init__(self, folder: Path, shard_label: str):
+        self.path = folder / "rows" / f"{shard_label}.jsonl"
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if self.path.exists():
+            data = self.path.read_bytes()
+            if data and not data.endswith(b"\n"):
+                self.path.write_bytes(data[:data.rfind(b"\n") + 1])
+
+    def add(self, row: dict) -> None:
+        with open(self.path, "a") as fh:
+            fh.write(json.dumps(row) + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+
+
+def rotation_error_deg(Ra, Rb) -> float:
+    c = (np.trace(np.asarray(Ra).T @ np.asarray(Rb)) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def make_row(exp_name: str, cond: Condition, i: int, query_meta: dict, map_name: str, result: dict) -> dict:
+    """One errors.csv row from a localize result and the query's ground truth."""
+    truth_c = np.asarray(query_meta["center_world"], float)
+    row = {"experiment": exp_name, "condition": cond.key, "query": i, "matcher": result["matcher"],
+           "status": result["status"], "error_m": None, "error_xy_m": None, "error_z_m": None,
+           "rotation_error_deg": None, "num_inliers": result.get("num_inliers", 0),
+           "num_matches": result.get("num_matches", 0), "runtime_s": result["runtime_s"]["total"],
+           "altitude_m": float(query_meta["altitude_agl"]),
+           "query_sun_el_deg": cond.query_sun.elevation_deg, "query_sun_az_deg": cond.query_sun.azimuth_deg,
+           "query_sun_paper_az_deg": cond.query_sun.paper_azimuth_deg, "query_lmst": cond.query_sun.lmst,
+           "map": map_name, "map_sun_el_deg": cond.map_sun.elevation_deg,
+           "map_sun_az_deg": cond.map_sun.azimuth_deg, "map_sun_paper_az_deg": cond.map_sun.paper_azimuth_deg,
+           "reason": result.get("reason"), "weights": result.get("weights")}
+    if result["status"] == "ok":
+        d = np.asarray(result["center_world"], float) - truth_c
+        row.update(error_m=float(np.linalg.norm(d)), error_xy_m=float(np.hypot(d[0], d[1])),
+                   error_z_m=float(d[2]),
+                   rotation_error_deg=rotation_error_deg(result["R_world_from_cam"], query_meta["R_world_from_cam"]))
+    return row
+
+
+# ------------------------------------------------------------------------------------------- matchers
+
+def default_matchers(weights: dict[str, str]) -> list[str]:
+    """Every registered matcher that can run here: loftr/geoloftr only with weights (given or shipped)."""
+    from mbl.matchers import MATCHERS
+    from mbl.matchers.loftr import shipped_checkpoint
+
+    return [m for m in MATCHERS if m not in ("loftr", "geoloftr") or m in weights or shipped_checkpoint(m)]
+
+
+def check_matchers(names: list[str], weights: dict[str, str]) -> None:
+    from mbl.matchers import MATCHERS
+
+    for name in (*names, *weights):
+        if name not in MATCHERS:
+            raise UserError(f"unknown matcher {name!r}; choose from {', '.join(MATCHERS)}")
+    if len(set(names)) != len(names):
+        raise UserError(f"--matchers {','.join(names)} names a matcher twice")
+    if not names:
+        raise UserError("no matchers to run; name some with --matchers")
+
+
+# -------------------------------------------------------------------------------------------- run
+
+def units_of(exp: Experiment, queries: int, shard: tuple[int, int]) -> list[tuple[Condition, int]]:
+    """Shard K of N: the K-th contiguous block of the (condition, query) units, condition-major."""
+    units = [(c, i) for c in exp.conditions for i in range(queries)]
+    k, n = shard
+    return units[len(units) * k // n:len(units) * (k + 1) // n]
+
+
+def run_accuracy(experiment: str, out: str | os.PathLike = "results", *, matchers: list[str] | None = None,
+                 weights: dict[str, str] | None = None, queries: int | None = None, protocol: str = "small",
+                 conditions: list[str] | None = None, shard: str | None = None, render_only: bool = False,
+                 protocol_overrides: dict | None = None, threads: int | None = None,
+                 show_progress: bool = True) -> dict:
+    """Run (or resume) one experiment; returns {"folder", "rows", "rendered", "report"}.
+
+    matchers: registry names (default: all that can run here); weights: {matcher: checkpoint};
+    queries: per condition (default: the protocol's); conditions: a subset of the experiment's keys;
+    shard: "K/N"; render_only: render this shard's share of the renders and stop;
+    protocol_overrides: Protocol fields (site_size_m, altitude_m, camera, render, ...) for small runs.
+    """
+    exp = get_experiment(experiment, conditions)
+    proto = get_protocol(protocol, queries, **(protocol_overrides or {}))
+    k, n = parse_shard(shard)
+    weights = dict(weights or {})
+    names = list(matchers) if matchers is not None else default_matchers(weights)
+    check_matchers(names, weights)
+    if exp.parts:  # altitude: the analysis of two other experiments' rows
+        parts = [run_accuracy(part, out, matchers=names, weights=weights, queries=queries, protocol=protocol,
+                              shard=shard, render_only=render_only, protocol_overrides=protocol_overrides,
+                              threads=threads, show_progress=show_progress) for part in exp.parts]
+        folder = Path(out) / exp.name
+        report = None
+        if not render_only and n == 1:
+            from .report import write_report
+
+            report = write_report(folder, [Path(p["folder"]) for p in parts], exp)
+        return {"folder": str(folder), "rows": sum(p["rows"] for p in parts),
+                "rendered": sum(p["rendered"] for p in parts), "report": report}
+
+    renders = BenchRenders(Path(out) / "renders", proto)
+    label = f"{exp.name}-{k}-of-{n}"
+    if render_only:
+        items = [("map", c.map_sun, 0) for c in exp.conditions]
+        items += [("query", c.query_sun, i) for c in exp.conditions for i in range(proto.queries)]
+        mine = list(dict.fromkeys(items))[k::n]
+        made = renders.ensure([s for kind, s, _ in mine if kind == "map"],
+                              [(s, i) for kind, s, i in mine if kind == "query"], label, show_progress)
+        return {"folder": str(renders.folder), "rows": 0, "rendered": made, "report": None}
+
+    from mbl.localize import LocalizeConfig
+
+    if threads:
+        import torch
+
+        torch.set_num_threads(int(threads))
+    lcfg = LocalizeConfig(search_size_m=proto.search_size_m)
+    folder = Path(out) / exp.name
+    built = _build_matchers(names, weights)  # bad weights fail before anything is written
+    config, idents = experiment_config(exp, proto, renders, lcfg), {m.name: m.identity() for m in built}
+    open_results(folder, config, idents)  # refuse to mix before spending time on renders
+    units = units_of(exp, proto.queries, (k, n))
+    made = renders.ensure([c.map_sun for c, _ in units], [(c.query_sun, i) for c, i in units], label, show_progress)
+    done = {row_key(r) for r in read_rows(folder)}
+    writer = RowWriter(folder, f"{k}-of-{n}")
+    count = _localize_units(exp, units, built, renders, lcfg, done, writer, show_progress)
+    report = None
+    if n == 1:
+        from .report import write_report
+
+        report = write_report(folder, [folder], exp)
+    return {"folder": str(folder), "rows": count, "rendered": made, "report": report}
+
+
+def _build_matchers(names: list[str], weights: dict[str, str]):
+    from mbl.matchers import make_matcher
+
+    return [make_matcher(name, weights.get(name)) for name in names]
+
+
+def _localize_units(exp: Experiment, units, matchers, renders: BenchRenders, lcfg, done: set, writer: RowWriter,
+                    show_progress: bool) -> int:
+    """Localize each unit with each matcher (matcher, then map, then query: window features stay hot)."""
+    from mbl.cache import FeatureCache
+    from mbl.localize import localize
+
+    from . import progress_bar
+
+    todo = [(m, c, i) for m in matchers for c, i in units if (c.key, i, m.name) not in done]
+    with progress_bar(show_progress) as bar:
+        task = bar.add_task(f"{exp.name}: localizing", total=len(todo) or 1)
+        cache, cache_for = None, None
+        for m, c, i in todo:
+            if cache_for != (m.name, c.map_sun.key):  # one map's windows at a time
+                cache, cache_for = FeatureCache(None, FEATURE_MEMORY_BYTES), (m.name, c.map_sun.key)
+            qpath = renders.query_path(c.query_sun, i)
+            meta = read_json(qpath.with_suffix(".json"))
+            result = localize(qpath, renders.map_path(c.map_sun), prior=tuple(meta["center_world"][:2]),
+                              yaw_prior_deg=meta.get("yaw_deg"), matcher=m, cache=cache, config=lcfg)
+            writer.add(make_row(exp.name, c, i, meta, renders.map_name(c.map_sun), result))
+            bar.update(task, advance=1, description=f"{exp.name}: {m.name} {c.key} q{i}")
+    return len(todo)

@@ -1,0 +1,159 @@
+"""An experiment's report from its rows: errors.csv, summary.md (the paper's numbers beside ours), PNGs."""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from pathlib import Path
+
+import numpy as np
+
+from martian_cli.errors import UserError
+from martian_cli.fileio import atomic_path, read_json
+
+from .experiments import AZ_LABEL, PROTOCOLS, Experiment, altitude_bins, in_bin
+from .plots import accuracy_at, accuracy_plot, cdf_plot, display_name, errors_of
+
+
+def condition_metrics(rows: list[dict]) -> dict:
+    """n, @1 m, @5 m, median error (failures count as infinitely far), failure rate."""
+    e = errors_of(rows)
+    n = int(e.size)
+    return {"n": n, "at1": accuracy_at(rows, 1.0), "at5": accuracy_at(rows, 5.0),
+            "median_m": float(np.median(e)) if n else math.nan,
+            "failed": float(np.mean([r["status"] != "ok" for r in rows])) if n else math.nan}
+
+
+def _pct(v: float) -> str:
+    return "-" if math.isnan(v) else f"{100 * v:.0f}%"
+
+
+def _metres(v: float) -> str:
+    return "-" if math.isnan(v) else ("failed" if math.isinf(v) else f"{v:.2f}")
+
+
+def write_errors_csv(path: Path, rows: list[dict], fields: tuple[str, ...]) -> None:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=fields, extrasaction="ignore", lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: "" if r.get(k) is None else r[k] for k in fields})
+    with atomic_path(path) as tmp:
+        tmp.write_text(buf.getvalue())
+
+
+def command_of(config: dict, out: Path, experiment: str) -> str:
+    """The command line that reproduces a results folder (the protocol's overrides, if any, noted)."""
+    p = config["protocol"]
+    named = PROTOCOLS[p["name"]].to_dict()
+    overrides = sorted(k for k in p if k != "queries" and p[k] != named[k])
+    cmd = (f"mars-mbl bench accuracy --experiment {experiment} --protocol {p['name']} "
+           f"--queries {p['queries']} --matchers {','.join(config['matchers'])} --out {out}")
+    return cmd + (f"  (plus library overrides of {', '.join(overrides)})" if overrides else "")
+
+
+def write_report(folder: Path, sources: list[Path], exp: Experiment) -> dict:
+    """errors.csv, summary.md and the plots of `exp` into `folder`, from the rows of `sources`
+    (the folder itself, or for an analysis such as altitude the folders of its parts)."""
+    from .accuracy import ROW_FIELDS, read_rows
+
+    configs = []
+    for src in sources:
+        if not (src / "config.json").exists():
+            raise UserError(f"{src}: no config.json; it is not a `mars-mbl bench accuracy` results folder")
+        configs.append(read_json(src / "config.json"))
+    rows = [r for src in sources for r in read_rows(src)]
+    order = {c.key: k for k, c in enumerate(exp.conditions)}
+    matchers = list(dict.fromkeys(m for cfg in configs for m in cfg["matchers"]))
+    rows.sort(key=lambda r: (r["experiment"], order.get(r["condition"], 0), matchers.index(r["matcher"])
+                             if r["matcher"] in matchers else 0, r["query"]))
+    folder.mkdir(parents=True, exist_ok=True)
+    write_errors_csv(folder / "errors.csv", rows, ROW_FIELDS)
+    present = [m for m in matchers if any(r["matcher"] == m for r in rows)]
+    queries = configs[0]["protocol"]["queries"]
+    bins = altitude_bins(tuple(configs[0]["protocol"]["altitude_m"]))
+    expected = len(exp.conditions) * queries * len(present)
+    plots = _plots(folder, rows, exp, present, bins)
+    summary = _summary(folder, rows, exp, configs, present, bins, plots, expected)
+    with atomic_path(folder / "summary.md") as tmp:
+        tmp.write_text(summary)
+    return {"errors": str(folder / "errors.csv"), "summary": str(folder / "summary.md"),
+            "plots": [str(folder / p) for p in plots], "rows": len(rows), "expected_rows": expected}
+
+
+def _plots(folder: Path, rows, exp: Experiment, matchers, bins) -> list[str]:
+    if not rows:
+        return []
+    groups = {"sun-el": ("el", "map sun elevation EL [deg]", 40.0),
+              "sun-az": ("az", "map sun azimuth AZ [deg, counterclockwise from east]", 0.0),
+              "martian-day": ("lmst", "query LMST [h] (map at 15:00)", 15.0)}
+    made = []
+    parts = exp.parts or (exp.name,)
+    if not exp.parts:
+        cdf_plot(rows, list(exp.conditions), matchers, folder / "cdf.png", exp.title)
+        made.append("cdf.png")
+    for part in parts:
+        suffix, x_label, marker = groups[part]
+        conds = [c for c in exp.conditions if any(r["experiment"] == part and r["condition"] == c.key for r in rows)]
+        if not conds:
+            continue
+        name = f"at1m_vs_{suffix}.png"
+        part_rows = [r for r in rows if r["experiment"] == part]
+        accuracy_plot(part_rows, conds, matchers, folder / name, x_label,
+                      f"{exp.title}: @1 m per altitude bin", marker, bins=bins)
+        made.append(name)
+    return made
+
+
+def _summary(folder: Path, rows, exp: Experiment, configs, matchers, bins, plots, expected) -> str:
+    cfg = configs[0]
+    p = cfg["protocol"]
+    site = cfg["renders"]["site"]
+    r = cfg["renders"]["render"]
+    lines = [f"# {exp.name}: {exp.title}", "", f"Made by: `{command_of(cfg, folder.parent, exp.name)}`", "",
+        f"- Site: synthetic benchmark site (seed {site['seed']}, never used for training), {site['size_m']:g} m "
+        f"square, centred at {site['center_lat']} N {site['center_lon']} E; ortho baked at LMST "
+        f"{site['bake_sun']['lmst']} ({site['bake_sun']['elevation_deg']:.1f} EL).",
+        f"- Queries: {p['queries']} per condition, nadir, {p['altitude_m'][0]:g}-{p['altitude_m'][1]:g} m above "
+        f"ground, {p['camera']['width']}x{p['camera']['height']} px; maps {p['map_res_m']:g} m/px; renders "
+        f"{r['engine']} {r['samples']} spp.",
+        f"- Localization: search area {p['search_size_m']:g} m square centred on the true position (as in the "
+        f"paper), clipped to the map; the map's product DTM as elevation.",
+        f"- Sun angles: {AZ_LABEL}; compass azimuths are in errors.csv (*_az_deg) beside the paper's "
+        "(*_paper_az_deg).",
+        f"- Rows: {len(rows)} of {expected} expected" + (" (incomplete: rerun or merge the missing shards)"
+                                                          if len(rows) < expected else "") + ".",
+        "- Paper column: the paper's @1 m (HiRISE Jezero, 500 queries) where it states one; Geo-LoFTR = "
+        "geoloftr, Fine-LoFTR = loftr, SIFT = sift.",
+        "",
+        "## Accuracy per condition",
+        "",
+        "| condition | query sun | map sun | matcher | n | @1 m | @5 m | median error [m] | failed | paper @1 m |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for c in exp.conditions:
+        for m in matchers:
+            sel = [x for x in rows if x["condition"] == c.key and x["matcher"] == m]
+            if not sel:
+                continue
+            k = condition_metrics(sel)
+            lines.append(f"| {c.key} | {c.query_sun.label()} | {c.map_sun.label()} | {display_name(m)} | {k['n']} | "
+                         f"{_pct(k['at1'])} | {_pct(k['at5'])} | {_metres(k['median_m'])} | {_pct(k['failed'])} | "
+                         f"{c.paper.get(m, '')} |")
+    lines += ["", "## @1 m per altitude bin", "",
+              "| condition | matcher | " + " | ".join(f"{lo:.4g}-{hi:.4g} m" for lo, hi in bins) + " |",
+              "| --- | --- | " + " | ".join("---" for _ in bins) + " |"]
+    for c in exp.conditions:
+        for m in matchers:
+            sel = [x for x in rows if x["condition"] == c.key and x["matcher"] == m]
+            if not sel:
+                continue
+            cells = []
+            for b in bins:
+                inb = [x for x in sel if in_bin(x["altitude_m"], b, bins)]
+                cells.append(f"{_pct(accuracy_at(inb, 1.0))} ({len(inb)})")
+            lines.append(f"| {c.key} | {display_name(m)} | " + " | ".join(cells) + " |")
+    if plots:
+        lines += ["", "## Plots", ""] + [f"![{p}]({p})" for p in plots]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,196 @@
+"""`mbl.bench` and `mars-mbl bench`: a tiny real experiment (Blender renders, SIFT, RANSAC-PnP), its
+tables and plots, resuming, sharding and merging, the speed benchmark, and bad input."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+
+import cv2
+import pytest
+from typer.testing import CliRunner
+
+from martian_cli.blender import RenderSettings
+from martian_cli.frames import PinholeCamera
+from mbl.bench.accuracy import RowWriter, read_rows, run_accuracy, units_of
+from mbl.bench.experiments import get_experiment, lmst_sun
+from mbl.bench.merge import merge_results
+from mbl.bench.speed import SpeedConfig, run_speed
+from mbl.cli import app
+
+runner = CliRunner()
+
+# a 128 m site, 160x120 px queries 20-30 m up, 4 samples per pixel: seconds per render
+TINY = dict(site_size_m=128.0, altitude_m=(20.0, 30.0), camera=PinholeCamera.from_lens(160, 120, 32.0, 80.0),
+            render=RenderSettings(samples=4))
+
+
+def tiny_run(out, **kw):
+    args = dict(matchers=["sift"], queries=2, conditions=["el40", "el2"], protocol_overrides=TINY,
+                show_progress=False)
+    return run_accuracy("sun-el", out, **{**args, **kw})
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench")
+    return out, tiny_run(out)
+
+
+def read_csv(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+# ----------------------------------------------------------------------------------------- experiments
+
+def test_paper_azimuths_are_converted_once():
+    el = get_experiment("sun-el")
+    assert [c.key for c in el.conditions] == ["el2", "el5", "el10", "el40", "el60", "el90"]
+    q = el.conditions[0].query_sun
+    assert (q.elevation_deg, q.azimuth_deg, q.paper_azimuth_deg) == (40.0, 270.0, 180.0)  # paper AZ 180 = west
+    az = get_experiment("sun-az")
+    assert az.conditions[0].query_sun.azimuth_deg == 90.0  # paper AZ 0 = east
+    assert [c.map_sun.azimuth_deg for c in az.conditions[:3]] == [90.0, 45.0, 0.0]
+    # the paper's HiRISE-like map of the Martian day: 15:00 LMST is (175.1 AZ, 39.9 EL) in its convention
+    ref = lmst_sun("15:00")
+    assert ref.paper_azimuth_deg == pytest.approx(175.1, abs=0.3)
+    assert ref.elevation_deg == pytest.approx(39.9, abs=0.3)
+    day = get_experiment("martian-day")
+    assert {c.map_sun for c in day.conditions} == {ref}
+    assert [c.key for c in get_experiment("altitude").conditions] == [c.key for c in el.conditions + az.conditions]
+
+
+def test_shards_split_the_units_exactly():
+    exp = get_experiment("sun-az")
+    parts = [units_of(exp, 5, (k, 3)) for k in range(3)]
+    flat = [(c.key, i) for p in parts for c, i in p]
+    assert len(flat) == len(set(flat)) == 8 * 5
+    assert all(len({c.key for c, _ in p}) <= 4 for p in parts)  # contiguous: few maps per shard
+
+
+# ----------------------------------------------------------------------------------------- tiny run
+
+def test_tiny_run_writes_errors_summary_and_plots(results):
+    out, res = results
+    folder = out / "sun-el"
+    rows = read_csv(folder / "errors.csv")
+    assert len(rows) == 4 and res["report"]["expected_rows"] == 4
+    assert {r["condition"] for r in rows} == {"el40", "el2"}
+    for r in rows:
+        assert r["matcher"] == "sift" and r["status"] in ("ok", "failed")
+        assert float(r["map_sun_paper_az_deg"]) == 180.0 and float(r["map_sun_az_deg"]) == 270.0
+        assert 20.0 <= float(r["altitude_m"]) <= 30.0
+    # same illumination as the map: SIFT localizes these 0.25 m/px renders to well under a metre
+    same = [r for r in rows if r["condition"] == "el40"]
+    assert all(r["status"] == "ok" and float(r["error_m"]) < 1.0 for r in same)
+    summary = (folder / "summary.md").read_text()
+    assert "| el40 |" in summary and "paper @1 m" in summary and "counterclockwise from east" in summary
+    assert "mars-mbl bench accuracy --experiment sun-el" in summary
+    for name in ("cdf.png", "at1m_vs_el.png"):
+        img = cv2.imread(str(folder / name))
+        assert img is not None and img.shape[0] > 200 and img.shape[1] > 300
+
+
+def test_rerun_resumes_without_rendering_or_localizing_again(results):
+    out, _ = results
+    again = tiny_run(out)
+    assert again["rows"] == 0 and again["rendered"] == 0
+    assert len(read_rows(out / "sun-el")) == 4
+
+
+def test_refuses_to_mix_another_configuration(results):
+    out, _ = results
+    before = (out / "sun-el" / "config.json").read_text()
+    r = runner.invoke(app, ["bench", "accuracy", "--experiment", "sun-el", "--matchers", "sift", "--queries", "3",
+                            "--out", str(out)])
+    assert r.exit_code == 2
+    assert "another configuration" in r.output and "refusing to mix" in r.output
+    assert (out / "sun-el" / "config.json").read_text() == before
+
+
+def test_torn_row_is_ignored_and_cut(tmp_path):
+    w = RowWriter(tmp_path, "0-of-1")
+    w.add({"condition": "el2", "query": 0, "matcher": "sift"})
+    with open(w.path, "a") as fh:
+        fh.write('{"condition": "el2", "que')  # an interrupted write
+    assert len(read_rows(tmp_path)) == 1
+    RowWriter(tmp_path, "0-of-1").add({"condition": "el2", "query": 1, "matcher": "sift"})
+    assert [json.loads(x)["query"] for x in w.path.read_text().splitlines()] == [0, 1]
+
+
+def test_merge_of_shard_copies_equals_the_whole(results, tmp_path):
+    out, _ = results
+    whole = read_csv(out / "sun-el" / "errors.csv")
+    rows = read_rows(out / "sun-el")
+    copies = []
+    for k in range(2):  # two machines' copies, each holding its half of the rows
+        f = tmp_path / f"shard{k}" / "sun-el"
+        (f / "rows").mkdir(parents=True)
+        shutil.copy(out / "sun-el" / "config.json", f / "config.json")
+        (f / "rows" / f"{k}-of-2.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows[k::2]))
+        copies.append(f)
+    rep = merge_results(copies, tmp_path / "merged" / "sun-el")
+    assert rep["rows"] == 4
+    assert sorted(map(str, read_csv(tmp_path / "merged" / "sun-el" / "errors.csv"))) == sorted(map(str, whole))
+    # a copy from another configuration is refused
+    cfg = json.loads((copies[1] / "config.json").read_text())
+    cfg["protocol"]["queries"] = 99
+    (copies[1] / "config.json").write_text(json.dumps(cfg))
+    r = runner.invoke(app, ["bench", "merge", str(copies[0]), str(copies[1]), "--into", str(tmp_path / "m2")])
+    assert r.exit_code == 2 and "another configuration" in r.output
+
+
+# ------------------------------------------------------------------------------------------ bad input
+
+@pytest.mark.parametrize("args, message", [
+    (["--experiment", "sun-moon"], "unknown experiment"),
+    (["--experiment", "sun-el", "--matchers", "orb"], "unknown matcher"),
+    (["--experiment", "sun-el", "--matchers", "sift", "--queries", "0"], "at least 1 query"),
+    (["--experiment", "sun-el", "--weights", "geoloftr"], "MATCHER=CHECKPOINT"),
+    (["--experiment", "sun-el", "--conditions", "el3"], "no condition 'el3'"),
+    (["--experiment", "sun-el", "--protocol", "huge"], "unknown protocol"),
+])
+def test_bad_accuracy_input_is_one_line_exit_2(tmp_path, args, message):
+    r = runner.invoke(app, ["bench", "accuracy", *args, "--out", str(tmp_path)])
+    assert r.exit_code == 2
+    assert message in r.output and "Traceback" not in r.output
+    assert not any(tmp_path.iterdir())  # nothing written
+
+
+def test_merge_of_a_folder_that_is_not_results(tmp_path):
+    r = runner.invoke(app, ["bench", "merge", str(tmp_path)])
+    assert r.exit_code == 2 and "not a `mars-mbl bench accuracy` results folder" in r.output
+
+
+# ----------------------------------------------------------------------------------------------- speed
+
+def test_speed_measures_both_models_beside_the_paper(tmp_path):
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        rep = run_speed(tmp_path, SpeedConfig(configs=("tiny",), size=(64, 48), repeats=2, warmup=1,
+                                              search_size_m=100.0), show_progress=False)
+    finally:
+        torch.set_num_threads(threads)
+    assert [m["kind"] for m in rep["models"]] == ["loftr", "geoloftr"]
+    assert rep["grid_windows"] == 2  # 400 px of map at 0.25 m/px: the 1024 px windows shrink to fit
+    for m in rep["models"]:
+        for part in m["per_window"].values():
+            assert part["median_s"] > 0 and part["runs"] == 2 and part["peak_memory_bytes"] > 0
+        assert set(m["per_query_grid"]) == {"naive", "cold", "cached"}
+    assert rep["ratios"]["paper forward, Geo-LoFTR / LoFTR"] == pytest.approx(887 / 543)
+    assert "forward (tiny), Geo-LoFTR / LoFTR" in rep["ratios"]
+    md = (tmp_path / "speed.md").read_text()
+    assert "543 +- 3" in md and "887 +- 27" in md and "Jetson AGX Xavier" in md and rep["hardware"] in md
+    assert json.loads((tmp_path / "speed.json").read_text())["grid_windows"] == 2
+
+
+def test_bad_speed_input(tmp_path):
+    r = runner.invoke(app, ["bench", "speed", "--configs", "huge", "--out", str(tmp_path)])
+    assert r.exit_code == 2 and "unknown model config" in r.output
+    r = runner.invoke(app, ["bench", "speed", "--size", "100x50", "--out", str(tmp_path)])
+    assert r.exit_code == 2 and "multiples of 8" in r.output
