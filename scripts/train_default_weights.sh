@@ -7,8 +7,8 @@ cd "$(dirname "$0")/.."
 MM=${MM:-.venv/bin/mars-mbl}
 OUT=${OUT:-work-data/train}
 SEED=${SEED:-1}
-STEPS=${STEPS:-600}
-SIZE=${SIZE:-320x240}
+STEPS=${STEPS:-400}
+SIZE=${SIZE:-160x120}
 STAGE=${1:-all}   # data | train | all
 
 if [ "$STAGE" != train ]; then
