@@ -18,15 +18,6 @@ from geoloftr.model import GeoLoFTR, LoFTR
 from martian_cli.errors import UserError
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny models run fastest on one thread, above all on a shared, busy CPU."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.fixture(scope="module")
 def public_loftr(tmp_path_factory):
     """A Lightning-style file with the public key names: kornia's LoFTR weights under state_dict, 'matcher.'."""

@@ -7,16 +7,6 @@ from geoloftr.config import get_config
 from geoloftr.losses import coarse_loss, coarse_supervision, fine_loss, fine_targets, loftr_loss
 from geoloftr.model import GeoLoFTR, LoFTR, coarse_cell_pixels, normalize_depth
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny models run fastest on one thread, above all on a shared, busy CPU."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 HW_C = (4, 6)  # a 32 x 48 px image
 
 

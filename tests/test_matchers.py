@@ -15,17 +15,6 @@ from mbl.matchers.base import Matches, to_uint8
 from mbl.matchers.disk_lightglue import KeypointLightGlue
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """One intra-op thread: on the shared test machine two threads spin against other jobs, several times slower."""
-    import torch
-
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def texture(shape, seed=0):
     """Multi-scale noise, like regolith seen from 50-100 m: rich in corners at every scale."""
     rng = np.random.default_rng(seed)

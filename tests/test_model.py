@@ -8,16 +8,6 @@ from geoloftr.config import get_config
 from geoloftr.model import GeoLoFTR, LoFTR, build_model, coarse_cell_pixels, normalize_depth
 from martian_cli.errors import UserError
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny models run fastest on one thread, above all on a shared, busy CPU."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 H, W = 64, 96
 
 

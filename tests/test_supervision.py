@@ -79,14 +79,6 @@ def query_to_window_exact(K, R, center, u, v):
     return pts[..., 0] / RES - 0.5, -pts[..., 1] / RES - 0.5
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Tiny tensors on a shared 2-core machine: one thread avoids contention that makes each op 10x slower."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
 
 @pytest.fixture(scope="module")
 def batch():

@@ -78,14 +78,6 @@ def write_renders(folder: Path, seed: int = 0) -> None:
             "sun": {"elevation_deg": 40.0, "azimuth_deg": 180.0}})
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Tiny models on a shared 2-core machine: one thread avoids contention that makes each op 10x slower."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
 
 @pytest.fixture(scope="module")
 def triplets(tmp_path_factory) -> Path:
