@@ -233,7 +233,7 @@ def _read_window(tif, page, c0, r0, w, h) -> np.ndarray:
         index = list(range(r0 // rps, (r0 + h - 1) // rps + 1))
         wanted = [(i, 0) for i in index]
         seg_h, seg_w = rps, page.imagewidth
-    for (ti, tj), k in zip(wanted, index):
+    for (ti, tj), k in zip(wanted, index, strict=True):
         fh.seek(page.dataoffsets[k])
         raw = fh.read(page.databytecounts[k])
         seg, _, _ = page.decode(raw, k)
