@@ -3,6 +3,9 @@
 A namespace (one folder) is keyed by the map file (path, size, mtime), the matcher's identity (name,
 weights, settings), the resize and, for depth-aware matchers, the elevation file and z_top; inside it each
 window's features are one `.npz` named by its box, so a new window layout reuses the windows it shares.
+A map relit to a query's sun (`localize --relight`) is another map: its windows get their own namespace,
+keyed by the relit area's key, and the relit area itself is kept under `relit/<key>.tif` (georeferenced,
+to look at), keyed by the map, the elevation under it, both suns, the area and the relight settings.
 Files are written atomically: an interrupted run leaves no half entry.
 """
 
@@ -17,6 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from martian_cli.fileio import atomic_path, write_json
+from martian_cli.frames import Grid
+from martian_cli.geotiff import read_geotiff, write_geotiff
 
 from .geometry import Elevation
 from .matchers.base import Features, Matcher
@@ -29,6 +34,29 @@ def _file_stamp(path: str | os.PathLike) -> dict:
     return {"path": str(p), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
 
 
+def _elevation_stamp(elevation: Elevation, with_z_top: bool = True) -> dict:
+    kind, _, path = elevation.source.partition(":")
+    stamp = {"kind": kind, **_file_stamp(path)}
+    if with_z_top:
+        stamp["z_top"] = elevation.z_top
+    return stamp
+
+
+def key_hash(key: dict) -> str:
+    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
+
+
+def relit_key(map_path: str | os.PathLike, elevation: Elevation, map_sun, query_sun,
+              area_px: tuple[int, int, int, int], config: dict) -> dict:
+    """What a relit search area depends on: the map file, the elevation file, both suns (degrees), the
+    area (col0, row0, col1, row1 map pixels: exposure and filters depend on it) and the relight settings."""
+    # the relight uses relative heights: a DTM's z_top (a full read) changes nothing; a depth map's does
+    kind = elevation.source.partition(":")[0]
+    return {"map": _file_stamp(map_path), "elevation": _elevation_stamp(elevation, with_z_top=kind == "depth"),
+            "map_sun": [float(v) for v in map_sun], "query_sun": [float(v) for v in query_sun],
+            "area_px": [int(v) for v in area_px], "relight": config}
+
+
 class FeatureCache:
     """Window features of one or more maps, on disk under `folder` (None: none) and in memory.
 
@@ -39,19 +67,21 @@ class FeatureCache:
     def __init__(self, folder: str | os.PathLike | None = None, memory_bytes: int = 1 << 30):
         self.folder = Path(folder) if folder is not None else None
         self.memory_bytes = memory_bytes
-        self._memory: OrderedDict[tuple[str, tuple[int, int, int, int]], Features] = OrderedDict()
+        self._memory: OrderedDict[tuple, Features] = OrderedDict()  # (namespace, box) -> features
         self._held = 0
         self.hits = 0
         self.misses = 0
 
     def namespace(self, map_path: str | os.PathLike, matcher: Matcher, resize_long_side: int,
-                  elevation: Elevation | None = None) -> str:
-        """The key of a map's features under one matcher and preprocessing (and elevation, for depth)."""
+                  elevation: Elevation | None = None, relit: str | None = None) -> str:
+        """The key of a map's features under one matcher and preprocessing (and elevation, for depth);
+        `relit`: the `key_hash` of the relit area the windows are cut from (None: the map as it is)."""
         key = {"map": _file_stamp(map_path), "matcher": matcher.identity(), "resize_long_side": resize_long_side}
         if matcher.uses_depth and elevation is not None:
-            kind, _, path = elevation.source.partition(":")
-            key["elevation"] = {"kind": kind, **_file_stamp(path), "z_top": elevation.z_top}
-        ns = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
+            key["elevation"] = _elevation_stamp(elevation)
+        if relit is not None:
+            key["relit"] = relit  # relit and plain windows never share features
+        ns = key_hash(key)
         if self.folder is not None and not (self.folder / ns / "key.json").exists():
             write_json(self.folder / ns / "key.json", key)  # what the folder holds, for people
         return ns
@@ -60,9 +90,8 @@ class FeatureCache:
         return self.folder / ns / f"{window.col0}_{window.row0}_{window.width}x{window.height}.npz"
 
     def get(self, ns: str, window: Window) -> Features | None:
-        mem = self._memory.get((ns, window.box))
+        mem = self._recall((ns, window.box))
         if mem is not None:
-            self._memory.move_to_end((ns, window.box))
             self.hits += 1
             return mem
         if self.folder is not None:
@@ -70,14 +99,39 @@ class FeatureCache:
             if p.exists():
                 with np.load(p, allow_pickle=False) as z:
                     feats = {k: z[k] for k in z.files}
-                self._remember(ns, window, feats)
+                self._remember((ns, window.box), feats)
                 self.hits += 1
                 return feats
         self.misses += 1
         return None
 
-    def _remember(self, ns: str, window: Window, feats: Features) -> None:
-        key = (ns, window.box)
+    def get_relit(self, key: dict) -> np.ndarray | None:
+        """A relit area stored under `key` (see `relit_key`), or None."""
+        h = key_hash(key)
+        mem = self._recall(("relit", h))
+        if mem is not None:
+            return mem["image"]
+        if self.folder is not None and (self.folder / "relit" / f"{h}.tif").exists():
+            image = read_geotiff(self.folder / "relit" / f"{h}.tif").data
+            self._remember(("relit", h), {"image": image})
+            return image
+        return None
+
+    def put_relit(self, key: dict, image: np.ndarray, grid: Grid) -> None:
+        """Keep a relit area (on `grid`, the area's part of the map grid) under `key`."""
+        h = key_hash(key)
+        self._remember(("relit", h), {"image": image})
+        if self.folder is not None:
+            write_geotiff(self.folder / "relit" / f"{h}.tif", image, grid)
+            write_json(self.folder / "relit" / f"{h}.json", key)  # what it is, for people
+
+    def _recall(self, key: tuple) -> Features | None:
+        mem = self._memory.get(key)
+        if mem is not None:
+            self._memory.move_to_end(key)
+        return mem
+
+    def _remember(self, key: tuple, feats: Features) -> None:
         if key in self._memory:
             return
         self._memory[key] = feats
@@ -87,7 +141,7 @@ class FeatureCache:
             self._held -= sum(v.nbytes for v in old.values())
 
     def put(self, ns: str, window: Window, feats: Features) -> None:
-        self._remember(ns, window, feats)
+        self._remember((ns, window.box), feats)
         if self.folder is not None:
             with atomic_path(self._path(ns, window)) as tmp:
                 np.savez(tmp, **feats)

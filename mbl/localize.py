@@ -7,14 +7,20 @@ mostly shadow, encoded (or taken from the feature cache) and matched; the most c
 windows go through RANSAC-PnP with the map points back-projected through the map grid and elevation.
 The result is a JSON-ready dict; failing to localize is a result (`status` "failed" with a `reason`),
 bad input raises `UserError`.
+
+With `relight=True` the search area (plus a margin) is first re-shaded from the elevation to the query's
+sun (martian_cli.relight, docs/relight.md) and the windows are cut from it, for any matcher: the map's
+sun from its metadata or `map_sun`, the query's from `query_sun` (angles, or a time through Mars24)
+or the query's own render JSON.
 """
 
 from __future__ import annotations
 
+import math
 import os
 import resource
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import cv2
@@ -24,8 +30,10 @@ from martian_cli.errors import UserError
 from martian_cli.fileio import atomic_path, read_json, write_json
 from martian_cli.frames import Grid, PinholeCamera
 from martian_cli.geotiff import Raster, read_geotiff, read_grid
+from martian_cli.relight import RelightConfig, check_sun, map_sun_from_metadata
+from martian_cli.relight import relight as relight_image
 
-from .cache import FeatureCache
+from .cache import FeatureCache, key_hash, relit_key
 from .geometry import Elevation, backproject_map, intersect_terrain, open_elevation, solve_pnp
 from .matchers import Matcher, Matches, default_matcher, make_matcher
 from .matchers.base import to_uint8
@@ -57,6 +65,9 @@ class LocalizeConfig:
     min_query_px: int = 64  # smallest query side accepted
     query_max_shadow: float = 0.95  # a query darker than this is "all shadow"
     query_min_std: float = 2.0  # a query flatter than this (8-bit levels) is "featureless"
+    relight_margin_m: float = 16.0  # relight this much map around the windows: cast shadows and the
+    # relight's filters reach in from outside the area (16 m: its spectral filter's reach at the defaults)
+    relight_config: RelightConfig = field(default_factory=RelightConfig)
 
 
 # ------------------------------------------------------------------------------------- inputs
@@ -117,6 +128,58 @@ def load_camera(camera, query_path: str | os.PathLike | None) -> PinholeCamera:
     if not isinstance(d, dict):
         raise UserError(f"{camera}: expected a JSON object with the camera intrinsics")
     return camera_from_dict(d, str(camera))
+
+
+def resolve_map_sun(map_path: str | os.PathLike, map_sun=None) -> tuple[tuple[float, float], str]:
+    """The map's acquisition sun (elevation, compass azimuth; degrees) and where it came from."""
+    if map_sun is not None:
+        return check_sun(map_sun, "--map-sun"), "given"
+    sun = map_sun_from_metadata(map_path)
+    if sun is None:
+        raise UserError(f"{map_path}: relighting needs the map's sun and its metadata records none (no sun in "
+                        f"{Path(map_path).with_suffix('.json').name}, no site.json baked_sun, no PDS3 label); "
+                        "give --map-sun EL,AZ")
+    return sun, f"metadata of {map_path}"
+
+
+def resolve_query_sun(query_sun, query_path: str | os.PathLike | None, grid: Grid) -> tuple[tuple[float, float], dict]:
+    """The flight's sun (elevation, compass azimuth; degrees) and where it came from.
+
+    query_sun: (EL, AZ); or a time, {"utc": ISO 8601} or {"date": YYYY-MM-DD, "lmst": HH:MM[:SS]}, through
+    Mars24 at the map's centre; or None: the "sun" block of the query's render JSON (QUERY.json).
+    """
+    if isinstance(query_sun, dict):
+        return _sun_from_time(query_sun, grid)
+    if query_sun is not None:
+        return check_sun(query_sun, "--query-sun"), {"source": "given"}
+    side = None if query_path is None else Path(query_path).with_suffix(".json")
+    if side is not None and side.is_file():
+        try:
+            meta = read_json(side)
+        except ValueError as exc:
+            raise UserError(f"{side}: not valid JSON ({exc})") from None
+        sun = meta.get("sun") if isinstance(meta, dict) else None
+        if isinstance(sun, dict) and "elevation_deg" in sun and "azimuth_deg" in sun:
+            return (check_sun((sun["elevation_deg"], sun["azimuth_deg"]), f"{side} sun"),
+                    {"source": f"query render json {side}"})
+    where = f" ({side.name} has no sun block)" if side is not None else ""
+    raise UserError(f"relighting needs the flight's sun: give --query-sun EL,AZ, --utc, or --date with --lmst{where}")
+
+
+def _sun_from_time(when: dict, grid: Grid) -> tuple[tuple[float, float], dict]:
+    from martian_cli.sun import format_hms, sun_for
+
+    unknown = sorted(set(when) - {"utc", "date", "lmst"})
+    if unknown:
+        raise UserError(f"query sun time: unknown keys {unknown}; give {{'utc': ...}} or {{'date': ..., 'lmst': ...}}")
+    lat, lon = (float(v) for v in grid.crs.to_latlon(*grid.center))
+    pos = sun_for(lat, lon, utc=when.get("utc"), date=when.get("date"), lmst=when.get("lmst"))
+    if pos.elevation_deg <= 0.0:
+        raise UserError(f"the sun is below the horizon then (elevation {pos.elevation_deg:.1f} deg at LMST "
+                        f"{format_hms(pos.lmst_hours)}, {lat:.3f} N {lon:.3f} E, the map's centre); pick a daytime LMST")
+    return (check_sun((pos.elevation_deg, pos.azimuth_deg), "query sun"),
+            {"source": "mars24", "utc": pos.utc.isoformat().replace("+00:00", "Z"),
+             "lmst": format_hms(pos.lmst_hours), "lat_deg": lat, "lon_east_deg": lon})
 
 
 def prepare_query(image: np.ndarray, long_side: int, yaw_deg: float | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -188,7 +251,8 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
              yaw_prior_deg: float | None = None, matcher: str | Matcher | None = None,
              weights: str | os.PathLike | None = None, cache: str | os.PathLike | FeatureCache | None = None,
              config: LocalizeConfig | None = None, out: str | os.PathLike | None = None,
-             viz: str | os.PathLike | None = None, progress: bool = False) -> dict:
+             viz: str | os.PathLike | None = None, progress: bool = False, relight: bool = False,
+             map_sun: tuple[float, float] | None = None, query_sun=None) -> dict:
     """Localize one query image against a georeferenced map; returns the pose result (see module doc).
 
     query: image path or array (then `camera` is required); map_path: grayscale GeoTIFF; dtm: elevation
@@ -196,8 +260,10 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
     (default QUERY.json); prior: (x, y[, z]) map-CRS metres; prior_sigma: (sx, sy) metres, search the
     3-sigma box; yaw_prior_deg: query heading (compass), the query is turned north-up before matching;
     matcher: registry name or a Matcher (default: `default_matcher()`); weights: checkpoint for
-    loftr/geoloftr; cache: folder or FeatureCache for map-window features; out: write the result JSON;
-    viz: write a picture of the inlier matches.
+    loftr/geoloftr; cache: folder or FeatureCache for map-window features (and relit areas); out: write
+    the result JSON; viz: write a picture of the inlier matches; relight: re-shade the search area to the
+    query's sun first (`config.relight_config`); map_sun: (EL, AZ) degrees, default from the map's
+    metadata; query_sun: see `resolve_query_sun`.
     """
     cfg = config or LocalizeConfig()
     t_start = time.perf_counter()
@@ -220,8 +286,15 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
     area = search_area(grid, None if prior is None else prior[:2], cfg.search_size_m, prior_sigma)
     shape = window_shape(cam.width, cam.height, cfg.window_width_px)
     windows = layout_windows(grid, area, shape, cfg.window_overlap)
-    covered = _bounds_of(grid, windows)
-    elevation = open_elevation(map_path, grid, covered, dtm)
+    box = _pixel_box(grid, windows)
+    if relight:
+        cfg.relight_config.validate()
+        msun, msun_from = resolve_map_sun(map_path, map_sun)
+        qsun, qsun_from = resolve_query_sun(query_sun, query_path, grid)
+        box = _pixel_box(grid, windows, int(math.ceil(cfg.relight_margin_m / grid.res)))
+    elif map_sun is not None or query_sun is not None:
+        raise UserError("a map or query sun is only used to relight the map: add --relight (relight=True)")
+    elevation = open_elevation(map_path, grid, _box_grid(grid, box).bounds, dtm)
     if isinstance(matcher, Matcher):
         if weights is not None:
             raise UserError("pass weights when naming the matcher, not with a Matcher instance")
@@ -231,7 +304,11 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
     store = cache if isinstance(cache, FeatureCache) or cache is None else FeatureCache(cache)
     if cfg.per_pair:
         store = None
-    ns = None if store is None else store.namespace(map_path, m, cfg.resize_long_side, elevation)
+    rkey = None
+    if relight:
+        rkey = relit_key(map_path, elevation, msun, qsun, box, asdict(cfg.relight_config))
+    ns = None if store is None else store.namespace(map_path, m, cfg.resize_long_side, elevation,
+                                                    relit=None if rkey is None else key_hash(rkey))
     times["load"] = time.perf_counter() - t_start
 
     result = {
@@ -246,8 +323,14 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
         "weights": m.weights,
         "crs": grid.crs.to_dict(),
         "search_area_px": list(area),
+        "relight": {"enabled": False},
         "config": asdict(cfg),
     }
+    if relight:
+        result["relight"] = {"enabled": True, "map_sun": {"elevation_deg": msun[0], "azimuth_deg": msun[1],
+                                                          "source": msun_from},
+                             "query_sun": {"elevation_deg": qsun[0], "azimuth_deg": qsun[1], **qsun_from},
+                             "area_px": list(box)}
 
     def finish(reason: str | None = None, **fields) -> dict:
         times["total"] = time.perf_counter() - t_start
@@ -271,8 +354,17 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
     A_inv = np.linalg.inv(A)
     times["query"] = time.perf_counter() - t
 
+    # -- relight the search area once, for every window (or take it from the cache)
+    read_map = _map_reader(map_path)
+    if relight:
+        t = time.perf_counter()
+        relit, hit = _relit_area(map_path, grid, box, elevation, (msun, qsun), cfg.relight_config, store, rkey)
+        read_map = _map_reader(map_path, relit, box)
+        result["relight"]["cache"] = "off" if store is None else "hit" if hit else "miss"
+        times["relight"] = time.perf_counter() - t
+
     # -- map windows: read, skip, encode (or take from the cache), match
-    found, counts = _match_windows(m, map_path, grid, windows, elevation, cfg, qfeats, prepared, A_inv, cam,
+    found, counts = _match_windows(m, read_map, grid, windows, elevation, cfg, qfeats, prepared, A_inv, cam,
                                    store, ns, times, progress)
 
     # -- global confidence threshold, then PnP
@@ -312,7 +404,7 @@ def _counts(total: int) -> dict:
     return {"total": total, "skipped_invalid_elevation": 0, "skipped_shadow": 0, "matched": 0}
 
 
-def _match_windows(m: Matcher, map_path: Path, grid: Grid, windows: list[Window], elevation: Elevation,
+def _match_windows(m: Matcher, read_map, grid: Grid, windows: list[Window], elevation: Elevation,
                    cfg: LocalizeConfig, qfeats, prepared: np.ndarray, A_inv: np.ndarray, cam: PinholeCamera,
                    store: FeatureCache | None, ns: str | None, times: dict, progress: bool):
     """Every window in batches: read and skip, encode or take from the cache, match, back-project."""
@@ -324,7 +416,7 @@ def _match_windows(m: Matcher, map_path: Path, grid: Grid, windows: list[Window]
             t = time.perf_counter()
             batch = []
             for w in windows[k:k + cfg.batch_size]:
-                item = _read_window(map_path, grid, w, elevation, cfg, m.uses_depth)
+                item = _read_window(read_map, grid, w, elevation, cfg, m.uses_depth)
                 if isinstance(item, str):
                     counts[item] += 1
                 else:
@@ -355,12 +447,46 @@ def _match_windows(m: Matcher, map_path: Path, grid: Grid, windows: list[Window]
     return found, counts
 
 
-def _bounds_of(grid: Grid, windows: list[Window]) -> tuple[float, float, float, float]:
-    c0 = min(w.col0 for w in windows)
-    r0 = min(w.row0 for w in windows)
-    c1 = max(w.col0 + w.width for w in windows)
-    r1 = max(w.row0 + w.height for w in windows)
-    return grid.window(c0, r0, c1 - c0, r1 - r0).bounds
+def _pixel_box(grid: Grid, windows: list[Window], margin_px: int = 0) -> tuple[int, int, int, int]:
+    """(col0, row0, col1, row1) of the windows, grown by `margin_px`, clipped to the map."""
+    c0 = max(0, min(w.col0 for w in windows) - margin_px)
+    r0 = max(0, min(w.row0 for w in windows) - margin_px)
+    c1 = min(grid.width, max(w.col0 + w.width for w in windows) + margin_px)
+    r1 = min(grid.height, max(w.row0 + w.height for w in windows) + margin_px)
+    return c0, r0, c1, r1
+
+
+def _box_grid(grid: Grid, box: tuple[int, int, int, int]) -> Grid:
+    c0, r0, c1, r1 = box
+    return grid.window(c0, r0, c1 - c0, r1 - r0)
+
+
+def _relit_area(map_path: Path, grid: Grid, box, elevation: Elevation, suns, rcfg: RelightConfig,
+                store: FeatureCache | None, key: dict) -> tuple[np.ndarray, bool]:
+    """The map's pixels in `box` relit from the map's sun to the query's, and whether the cache had them.
+
+    The elevation is the localizer's own (DTM or map depth) on the map grid; the confidence the relight
+    also gives is not used: windows are skipped by their elevation and shadow, as unrelit ones.
+    """
+    g = _box_grid(grid, box)
+    if store is not None:
+        cached = store.get_relit(key)
+        if cached is not None and cached.shape == g.shape:
+            return cached, True
+    c0, r0 = box[:2]
+    image = read_geotiff(map_path, (c0, r0, g.width, g.height)).data
+    relit, _ = relight_image(image, elevation.window(g), grid.res, *suns, rcfg)
+    if store is not None:
+        store.put_relit(key, relit, g)
+    return relit, False
+
+
+def _map_reader(map_path: Path, relit: np.ndarray | None = None, box=None):
+    """window -> its map pixels: read from the GeoTIFF, or cut from `relit` (the map's pixels in `box`)."""
+    if relit is None:
+        return lambda w: read_geotiff(map_path, w.box).data
+    c0, r0 = box[:2]
+    return lambda w: relit[w.row0 - r0:w.row0 - r0 + w.height, w.col0 - c0:w.col0 - c0 + w.width]
 
 
 def _query_problem(image: np.ndarray, cfg: LocalizeConfig) -> str | None:
@@ -379,14 +505,14 @@ def _no_match_reason(counts: dict) -> str:
     return "no matches between the query and the map windows"
 
 
-def _read_window(map_path: Path, grid: Grid, w: Window, elevation: Elevation, cfg: LocalizeConfig,
+def _read_window(read_map, grid: Grid, w: Window, elevation: Elevation, cfg: LocalizeConfig,
                  uses_depth: bool) -> dict | str:
     """A window ready to encode, or the name of the counter it is skipped under."""
     wgrid = w.grid(grid)
     elev = elevation.window(wgrid)
     if np.mean(~np.isfinite(elev)) >= cfg.max_invalid_elevation:
         return "skipped_invalid_elevation"
-    img = to_uint8(read_geotiff(map_path, w.box).data)
+    img = to_uint8(read_map(w))
     if np.mean(img <= cfg.shadow_intensity) >= cfg.max_shadow:
         return "skipped_shadow"
     small, A = prepare_query(img, cfg.resize_long_side)  # the same resize as the query's

@@ -8,6 +8,8 @@ from typing import Optional
 
 import typer
 
+from martian_cli.errors import UserError
+
 from .common import console, parse_floats, user_errors
 
 
@@ -43,8 +45,22 @@ def register(app: typer.Typer) -> None:
                                                 "it on stdout)."),
         viz: Optional[Path] = typer.Option(None, "--viz", help="Write a PNG of the matches (inliers green) and "
                                            "the query footprint, when there are matches."),
-        cache: Optional[Path] = typer.Option(None, "--cache", help="Folder for map-window features, reused by "
-                                             "later runs on the same map and matcher."),
+        cache: Optional[Path] = typer.Option(None, "--cache", help="Folder for map-window features (and relit "
+                                             "search areas), reused by later runs on the same map and matcher."),
+        relight: bool = typer.Option(False, "--relight", help="Re-shade the search area (plus a margin) from the "
+                                     "elevation to the flight's sun before matching (docs/relight.md); any matcher."),
+        map_sun: Optional[str] = typer.Option(None, "--map-sun", help="With --relight: the map's sun EL,AZ in degrees "
+                                              "(elevation above the horizon, azimuth clockwise from north); default: "
+                                              "the map's metadata (NAME.json, site.json baked_sun, a HiRISE .LBL)."),
+        query_sun: Optional[str] = typer.Option(None, "--query-sun", help="With --relight: the flight's sun EL,AZ in "
+                                                "degrees (elevation, azimuth clockwise from north); default: from "
+                                                "--utc or --date/--lmst, else the sun block of QUERY.json."),
+        utc: Optional[str] = typer.Option(None, "--utc", help="With --relight: flight time, UTC ISO 8601 (e.g. "
+                                          "2031-05-10T12:00:00Z); Mars24 sun at the map's centre."),
+        date: Optional[str] = typer.Option(None, "--date", help="With --relight: flight's Earth date YYYY-MM-DD "
+                                           "(UTC); use with --lmst."),
+        lmst: Optional[str] = typer.Option(None, "--lmst", help="With --relight: flight's local mean solar time "
+                                           "HH:MM[:SS] (Mars hours) at the map's centre; use with --date."),
     ):
         """Localize a query image on a map: pose (centre, rotation, lat/lon) in the map's CRS, in JSON.
 
@@ -52,13 +68,26 @@ def register(app: typer.Typer) -> None:
         """
         from mbl.localize import LocalizeConfig, localize
 
+        when = {k: v for k, v in (("utc", utc), ("date", date), ("lmst", lmst)) if v is not None}
+        sun = parse_floats(query_sun, 2, "--query-sun")
+        if sun is not None and when:
+            raise UserError("give the flight's sun either as --query-sun EL,AZ or as a time (--utc, or --date with "
+                            "--lmst), not both")
         result = localize(
             query, map_path, dtm=dtm, camera=camera, prior=parse_floats(prior, (2, 3), "--prior"),
             prior_sigma=parse_floats(prior_sigma, 2, "--prior-sigma"), yaw_prior_deg=yaw_prior,
             matcher=matcher, weights=weights, cache=cache, config=LocalizeConfig(search_size_m=search_size),
-            out=out_path, viz=viz, progress=True)
+            out=out_path, viz=viz, progress=True, relight=relight, map_sun=parse_floats(map_sun, 2, "--map-sun"),
+            query_sun=sun if sun is not None else when or None)
         if out_path is None:
             typer.echo(json.dumps(result, indent=2))
+        rl = result["relight"]
+        if rl["enabled"] and "relight" in result["runtime_s"]:
+            ms, qs = rl["map_sun"], rl["query_sun"]
+            console.print(f"relit the search area from sun EL {ms['elevation_deg']:.1f} AZ {ms['azimuth_deg']:.1f} to "
+                          f"EL {qs['elevation_deg']:.1f} AZ {qs['azimuth_deg']:.1f} deg ({qs['source']}) in "
+                          f"{result['runtime_s']['relight']:.1f} s (cache: {rl['cache']})", highlight=False,
+                          soft_wrap=True)
         if result["status"] == "ok":
             x, y, z = result["center_world"]
             console.print(f"ok: centre ({x:.2f}, {y:.2f}, {z:.2f}) m, lat {result['lat']:.6f} lon "
