@@ -309,7 +309,8 @@ def _hf_filter_params(hf_tiles, map_sun, target_sun, cfg: RelightConfig):
         cols.append(P[band] / hf.size)
     A, y = np.concatenate(rows), np.concatenate(cols)
     (a, b), *_ = np.linalg.lstsq(A, y, rcond=None)
-    g = min(_slope_gain(target_sun, cfg) / _slope_gain(map_sun, cfg), cfg.hf_gain_max)
+    gm = _slope_gain(map_sun, cfg)  # 0 for a map sun at the zenith: no slope shading to relight (b ~ 0)
+    g = min(_slope_gain(target_sun, cfg) / gm, cfg.hf_gain_max) if gm > 0 else cfg.hf_gain_max
     return max(float(a), 1e-12), max(float(b), 0.0), g
 
 

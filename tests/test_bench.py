@@ -1,19 +1,22 @@
 """`mbl.bench` and `mars-mbl bench`: a tiny real experiment (Blender renders, SIFT, RANSAC-PnP), its
-tables and plots, resuming, sharding and merging, the speed benchmark, and bad input."""
+tables and plots, resuming, sharding and merging, a relit variant, the speed and render-speed
+benchmarks, and bad input."""
 
 from __future__ import annotations
 
 import csv
 import json
 import shutil
+from pathlib import Path
 
 import cv2
 import pytest
 from typer.testing import CliRunner
 
 from martian_cli.blender import RenderSettings
+from martian_cli.errors import UserError
 from martian_cli.frames import PinholeCamera
-from mbl.bench.accuracy import RowWriter, read_rows, run_accuracy, units_of
+from mbl.bench.accuracy import RowWriter, open_results, read_rows, run_accuracy, units_of
 from mbl.bench.experiments import get_experiment, lmst_sun
 from mbl.bench.merge import merge_results
 from mbl.bench.speed import SpeedConfig, run_speed
@@ -142,11 +145,52 @@ def test_merge_of_shard_copies_equals_the_whole(results, tmp_path):
     assert r.exit_code == 2 and "another configuration" in r.output
 
 
+# ------------------------------------------------------------------------------------- relit variant
+
+@pytest.fixture(scope="module")
+def relit(results, tmp_path_factory):
+    """sift+relight on one condition, 2 queries, on a copy of the tiny run's renders (nothing to render)."""
+    out = tmp_path_factory.mktemp("bench-relit")
+    shutil.copytree(results[0] / "renders", out / "renders")
+    return out, tiny_run(out, matchers=["sift+relight"], conditions=["el40"])
+
+
+def test_relit_variant_rows_report_and_cache(relit):
+    out, res = relit
+    assert res["rendered"] == 0 and res["rows"] == 2
+    folder = out / "sun-el"
+    rows = sorted(read_csv(folder / "errors.csv"), key=lambda r: int(r["query"]))
+    assert [r["matcher"] for r in rows] == ["sift+relight"] * 2 and {r["condition"] for r in rows} == {"el40"}
+    # relit to the map's own sun the map is unchanged: as good as plain SIFT (well under a metre)
+    assert all(r["status"] == "ok" and float(r["error_m"]) < 1.0 for r in rows)
+    # the whole map is every query's search area: relit once for the condition, reused by the second query
+    assert [r["relight_cache"] for r in rows] == ["miss", "hit"]
+    assert len(list((out / "renders").glob("*/cache/relit/*.tif"))) == 1
+    summary = (folder / "summary.md").read_text()
+    assert "| SIFT+relight |" in summary and "--matchers sift+relight" in summary and "NAME+relight" in summary
+    assert cv2.imread(str(folder / "cdf.png")) is not None
+    config = json.loads((folder / "config.json").read_text())
+    assert config["matchers"]["sift+relight"].endswith("+relight")
+    # the mixing check sees the variant: other weights under its name are refused
+    base = {k: v for k, v in config.items() if k != "matchers"}
+    with pytest.raises(UserError, match="sift\\+relight results made with other weights"):
+        open_results(folder, base, {"sift+relight": "sift:other"})
+
+
+def test_relit_variant_resumes(relit):
+    out, _ = relit
+    again = tiny_run(out, matchers=["sift+relight"], conditions=["el40"])
+    assert again["rows"] == 0 and again["rendered"] == 0
+
+
 # ------------------------------------------------------------------------------------------ bad input
 
 @pytest.mark.parametrize("args, message", [
     (["--experiment", "sun-moon"], "unknown experiment"),
     (["--experiment", "sun-el", "--matchers", "orb"], "unknown matcher"),
+    (["--experiment", "sun-el", "--matchers", "sift,sift+shade"], "unknown matcher variant 'sift+shade'"),
+    (["--experiment", "sun-el", "--matchers", "orb+relight"], "unknown matcher 'orb'"),
+    (["--experiment", "sun-el", "--weights", "geoloftr+relight=x.pt"], "without +relight"),
     (["--experiment", "sun-el", "--matchers", "sift", "--queries", "0"], "at least 1 query"),
     (["--experiment", "sun-el", "--weights", "geoloftr"], "MATCHER=CHECKPOINT"),
     (["--experiment", "sun-el", "--conditions", "el3"], "no condition 'el3'"),
@@ -155,7 +199,7 @@ def test_merge_of_shard_copies_equals_the_whole(results, tmp_path):
 def test_bad_accuracy_input_is_one_line_exit_2(tmp_path, args, message):
     r = runner.invoke(app, ["bench", "accuracy", *args, "--out", str(tmp_path)])
     assert r.exit_code == 2
-    assert message in r.output and "Traceback" not in r.output
+    assert message in r.output and "Traceback" not in r.output and len(r.output.strip().splitlines()) == 1
     assert not any(tmp_path.iterdir())  # nothing written
 
 
@@ -194,3 +238,38 @@ def test_bad_speed_input(tmp_path):
     assert r.exit_code == 2 and "unknown model config" in r.output
     r = runner.invoke(app, ["bench", "speed", "--size", "100x50", "--out", str(tmp_path)])
     assert r.exit_code == 2 and "multiples of 8" in r.output
+
+
+# ---------------------------------------------------------------------------------------- render speed
+
+def _keys(d, prefix=""):
+    return {prefix + k for k in d} | {x for k, v in d.items() if isinstance(v, dict) for x in _keys(v, f"{prefix}{k}.")}
+
+
+def test_render_speed_tiny(results, tmp_path):
+    site = next((results[0] / "renders").glob("*/site"))
+    r = runner.invoke(app, ["bench", "render", "--site", str(site), "--samples", "2", "--frames", "1", "--map-px",
+                            "64", "--size", "160x120", "--altitude", "20,30", "--out", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    assert "observations 160x120 @ 2 spp" in r.output and "MP/min" in r.output
+    got = json.loads((tmp_path / "render_speed.json").read_text())
+    # the fields the former bench/render_speed.py wrote (its committed result)
+    shipped = json.loads((Path(__file__).parents[1] / "bench" / "results" / "render_speed.json").read_text())
+    assert _keys(got) == _keys(shipped)
+    o, m = got["observations"], got["map"]
+    assert o["size"] == [160, 120] and o["frames"] == 1 and 20.0 <= o["altitudes_m"][0] <= 30.0
+    assert o["frames_per_minute"] > 0 and o["cpu_s_per_frame"] > 0
+    assert m["size"] == [64, 64] and m["resolution_m"] == 0.25 and m["megapixels_per_minute"] > 0
+    assert got["samples"] == 2 and got["engine"] == "cycles"
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--frames", "0"], "at least 1 timed observation"),
+    (["--size", "160"], "WIDTHxHEIGHT"),
+    (["--altitude", "30,20"], "0 < low <= high"),
+    (["--samples", "0"], "at least 1 sample"),
+])
+def test_bad_render_speed_input(tmp_path, args, message):
+    r = runner.invoke(app, ["bench", "render", *args, "--out", str(tmp_path)])
+    assert r.exit_code == 2 and message in r.output and "Traceback" not in r.output
+    assert not any(tmp_path.iterdir())

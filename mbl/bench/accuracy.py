@@ -5,11 +5,16 @@
       <experiment>/config.json       what the rows were made with; a different configuration is refused
       <experiment>/rows/K-of-N.jsonl one line per (condition, query, matcher), appended as they finish
       <experiment>/errors.csv, summary.md, *.png   written by `write_report` (and `bench merge`)
+      renders/<...>/cache/relit/<key>.tif  search areas relit for the `+relight` variants, one per map,
+                                     query sun and area (shared by every relit matcher and rerun)
 
 Everything resumes: renders are listed in the render folder's manifest when complete, rows are keyed by
 (condition, query, matcher) and skipped when present. Shard K/N takes the K-th contiguous block of the
 (condition, query) units in condition order, so a shard needs few maps; `render_only` renders the
 K-th share of everything instead, so shards can render first and localize after without duplicates.
+
+A matcher named `NAME+relight` (sift+relight, geoloftr+relight, ...) is `NAME` run on the map relit from
+its render sun to the query's (`localize(..., relight=True)`); rows, tables and plots carry that name.
 """
 
 from __future__ import annotations
@@ -19,12 +24,15 @@ import hashlib
 import json
 import math
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from martian_cli.errors import UserError
 from martian_cli.fileio import Manifest, parse_shard, read_json, write_json
+from mbl.cache import FeatureCache
+from mbl.matchers.base import Matcher
 
 from .experiments import (
     JEZERO_LAT,
@@ -43,11 +51,13 @@ POSE_STREAM = 8  # the poses' random stream, apart from the site generator's own
 GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 MAX_POSE_TRIES = 4000
 FEATURE_MEMORY_BYTES = 4 << 30  # one map's window features per matcher (30 full-size LoFTR windows ~1.3 GB)
+RELIT_MEMORY_BYTES = 512 << 20  # relit areas kept in memory (a paper-size 1 km^2 area: 17 MB at 8 bits)
+RELIGHT_SUFFIX = "+relight"
 
 ROW_FIELDS = ("experiment", "condition", "query", "matcher", "status", "error_m", "error_xy_m", "error_z_m",
               "rotation_error_deg", "num_inliers", "num_matches", "runtime_s", "altitude_m",
               "query_sun_el_deg", "query_sun_az_deg", "query_sun_paper_az_deg", "query_lmst", "map",
-              "map_sun_el_deg", "map_sun_az_deg", "map_sun_paper_az_deg", "reason", "weights")
+              "map_sun_el_deg", "map_sun_az_deg", "map_sun_paper_az_deg", "reason", "weights", "relight_cache")
 
 
 # ------------------------------------------------------------------------------------------- renders
@@ -270,10 +280,12 @@ def rotation_error_deg(Ra, Rb) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
-def make_row(exp_name: str, cond: Condition, i: int, query_meta: dict, map_name: str, result: dict) -> dict:
-    """One errors.csv row from a localize result and the query's ground truth."""
+def make_row(exp_name: str, cond: Condition, i: int, query_meta: dict, map_name: str, result: dict,
+             matcher: str | None = None) -> dict:
+    """One errors.csv row from a localize result and the query's ground truth; `matcher`: the name the
+    row carries (a variant's, e.g. sift+relight; default the result's matcher)."""
     truth_c = np.asarray(query_meta["center_world"], float)
-    row = {"experiment": exp_name, "condition": cond.key, "query": i, "matcher": result["matcher"],
+    row = {"experiment": exp_name, "condition": cond.key, "query": i, "matcher": matcher or result["matcher"],
            "status": result["status"], "error_m": None, "error_xy_m": None, "error_z_m": None,
            "rotation_error_deg": None, "num_inliers": result.get("num_inliers", 0),
            "num_matches": result.get("num_matches", 0), "runtime_s": result["runtime_s"]["total"],
@@ -282,7 +294,8 @@ def make_row(exp_name: str, cond: Condition, i: int, query_meta: dict, map_name:
            "query_sun_paper_az_deg": cond.query_sun.paper_azimuth_deg, "query_lmst": cond.query_sun.lmst,
            "map": map_name, "map_sun_el_deg": cond.map_sun.elevation_deg,
            "map_sun_az_deg": cond.map_sun.azimuth_deg, "map_sun_paper_az_deg": cond.map_sun.paper_azimuth_deg,
-           "reason": result.get("reason"), "weights": result.get("weights")}
+           "reason": result.get("reason"), "weights": result.get("weights"),
+           "relight_cache": result.get("relight", {}).get("cache")}
     if result["status"] == "ok":
         d = np.asarray(result["center_world"], float) - truth_c
         row.update(error_m=float(np.linalg.norm(d)), error_xy_m=float(np.hypot(d[0], d[1])),
@@ -301,12 +314,27 @@ def default_matchers(weights: dict[str, str]) -> list[str]:
     return [m for m in MATCHERS if m not in ("loftr", "geoloftr") or m in weights or shipped_checkpoint(m)]
 
 
+def split_variant(name: str) -> tuple[str, bool]:
+    """A benchmark matcher name -> (registry name, relight): sift -> (sift, False), sift+relight -> (sift, True)."""
+    base, plus, suffix = name.partition("+")
+    if not plus:
+        return name, False
+    if plus + suffix != RELIGHT_SUFFIX:
+        raise UserError(f"unknown matcher variant {name!r}: the only suffix is {RELIGHT_SUFFIX} (e.g. sift{RELIGHT_SUFFIX})")
+    return base, True
+
+
 def check_matchers(names: list[str], weights: dict[str, str]) -> None:
     from mbl.matchers import MATCHERS
 
-    for name in (*names, *weights):
+    for name in weights:
+        if name.endswith(RELIGHT_SUFFIX):
+            raise UserError(f"--weights {name}=...: name the matcher without {RELIGHT_SUFFIX} "
+                            f"({split_variant(name)[0]}=CKPT serves both variants)")
+    for name in (*[split_variant(n)[0] for n in names], *weights):
         if name not in MATCHERS:
-            raise UserError(f"unknown matcher {name!r}; choose from {', '.join(MATCHERS)}")
+            raise UserError(f"unknown matcher {name!r}; choose from {', '.join(MATCHERS)} (each also as "
+                            f"NAME{RELIGHT_SUFFIX})")
     if len(set(names)) != len(names):
         raise UserError(f"--matchers {','.join(names)} names a matcher twice")
     if not names:
@@ -371,8 +399,8 @@ def run_accuracy(experiment: str, out: str | os.PathLike = "results", *, matcher
         torch.set_num_threads(int(threads))
     lcfg = LocalizeConfig(search_size_m=proto.search_size_m)
     folder = Path(out) / exp.name
-    built = _build_matchers(names, weights)  # bad weights fail before anything is written
-    config, idents = experiment_config(exp, proto, renders, lcfg), {m.name: m.identity() for m in built}
+    built = _build_variants(names, weights)  # bad weights fail before anything is written
+    config, idents = experiment_config(exp, proto, renders, lcfg), {v.name: v.identity() for v in built}
     open_results(folder, config, idents)  # refuse to mix before spending time on renders
     units = units_of(exp, proto.queries, (k, n))
     made = renders.ensure([c.map_sun for c, _ in units], [(c.query_sun, i) for c, i in units], label, show_progress)
@@ -387,31 +415,73 @@ def run_accuracy(experiment: str, out: str | os.PathLike = "results", *, matcher
     return {"folder": str(folder), "rows": count, "rendered": made, "report": report}
 
 
-def _build_matchers(names: list[str], weights: dict[str, str]):
+@dataclass(frozen=True)
+class Variant:
+    """A benchmark matcher: a registry matcher, run on the map as rendered or relit to the query's sun."""
+
+    name: str  # what rows, tables and plots call it: sift, sift+relight
+    matcher: Matcher  # shared by a matcher's plain and relit variants
+    relight: bool
+
+    def identity(self) -> str:
+        return self.matcher.identity() + (RELIGHT_SUFFIX if self.relight else "")
+
+
+def _build_variants(names: list[str], weights: dict[str, str]) -> list[Variant]:
     from mbl.matchers import make_matcher
 
-    return [make_matcher(name, weights.get(name)) for name in names]
+    built, variants = {}, []
+    for name in names:
+        base, relight = split_variant(name)
+        if base not in built:  # sift and sift+relight share one model
+            built[base] = make_matcher(base, weights.get(base))
+        variants.append(Variant(name, built[base], relight))
+    return variants
 
 
-def _localize_units(exp: Experiment, units, matchers, renders: BenchRenders, lcfg, done: set, writer: RowWriter,
-                    show_progress: bool) -> int:
-    """Localize each unit with each matcher (matcher, then map, then query: window features stay hot)."""
-    from mbl.cache import FeatureCache
+class RelitStore(FeatureCache):
+    """The localize cache for one relit map: window features in memory (a learned matcher's are tens of
+    MB per window), relit areas from `relit`, a cache on disk shared by every relit variant, query and
+    rerun, so each (map, query sun, area) is relit once."""
+
+    def __init__(self, relit: FeatureCache, memory_bytes: int):
+        super().__init__(None, memory_bytes)
+        self.relit = relit
+
+    def get_relit(self, key: dict):
+        return self.relit.get_relit(key)
+
+    def put_relit(self, key: dict, image, grid) -> None:
+        self.relit.put_relit(key, image, grid)
+
+
+def _localize_units(exp: Experiment, units, variants: list[Variant], renders: BenchRenders, lcfg, done: set,
+                    writer: RowWriter, show_progress: bool) -> int:
+    """Localize each unit with each variant (variant, then map, then query: window features stay hot)."""
     from mbl.localize import localize
 
     from . import progress_bar
 
-    todo = [(m, c, i) for m in matchers for c, i in units if (c.key, i, m.name) not in done]
+    relit = FeatureCache(renders.folder / "cache", RELIT_MEMORY_BYTES)
+    todo = [(v, c, i) for v in variants for c, i in units if (c.key, i, v.name) not in done]
     with progress_bar(show_progress) as bar:
         task = bar.add_task(f"{exp.name}: localizing", total=len(todo) or 1)
         cache, cache_for = None, None
-        for m, c, i in todo:
-            if cache_for != (m.name, c.map_sun.key):  # one map's windows at a time
-                cache, cache_for = FeatureCache(None, FEATURE_MEMORY_BYTES), (m.name, c.map_sun.key)
+        for v, c, i in todo:
+            # one map's windows at a time; a relit map is another map per query sun
+            key = (v.name, c.map_sun.key, c.query_sun.key if v.relight else None)
+            if cache_for != key:
+                cache = RelitStore(relit, FEATURE_MEMORY_BYTES) if v.relight else FeatureCache(None, FEATURE_MEMORY_BYTES)
+                cache_for = key
             qpath = renders.query_path(c.query_sun, i)
             meta = read_json(qpath.with_suffix(".json"))
+            suns = {}
+            if v.relight:  # the render suns, as the flight and the map's metadata would give them
+                suns = dict(relight=True, map_sun=(c.map_sun.elevation_deg, c.map_sun.azimuth_deg),
+                            query_sun=(c.query_sun.elevation_deg, c.query_sun.azimuth_deg))
             result = localize(qpath, renders.map_path(c.map_sun), prior=tuple(meta["center_world"][:2]),
-                              yaw_prior_deg=meta.get("yaw_deg"), matcher=m, cache=cache, config=lcfg)
-            writer.add(make_row(exp.name, c, i, meta, renders.map_name(c.map_sun), result))
-            bar.update(task, advance=1, description=f"{exp.name}: {m.name} {c.key} q{i}")
+                              yaw_prior_deg=meta.get("yaw_deg"), matcher=v.matcher, cache=cache, config=lcfg,
+                              **suns)
+            writer.add(make_row(exp.name, c, i, meta, renders.map_name(c.map_sun), result, v.name))
+            bar.update(task, advance=1, description=f"{exp.name}: {v.name} {c.key} q{i}")
     return len(todo)

@@ -22,7 +22,15 @@ COLORS = {"geoloftr": "tab:red", "loftr": "tab:blue", "sift": "tab:green", "disk
 
 
 def display_name(matcher: str) -> str:
-    return NAMES.get(matcher, matcher)
+    """Geo-LoFTR, SIFT+relight, ... (a variant keeps its suffix)."""
+    base, plus, suffix = matcher.partition("+")
+    return NAMES.get(base, base) + plus + suffix
+
+
+def line_style(matcher: str) -> dict:
+    """A matcher's colour; its relit variant (NAME+relight) in the same colour, dashed."""
+    base, plus, _ = matcher.partition("+")
+    return {"color": COLORS.get(base), "ls": "--" if plus else "-"}
 
 
 def errors_of(rows: list[dict]) -> np.ndarray:
@@ -65,7 +73,7 @@ def cdf_plot(rows: list[dict], conditions: list[Condition], matchers: list[str],
         for m in matchers:
             e = errors_of([r for r in rows if r["condition"] == c.key and r["matcher"] == m])
             if e.size:
-                ax.plot(x, (e[None, :] <= x[:, None]).mean(axis=1), color=COLORS.get(m), label=display_name(m))
+                ax.plot(x, (e[None, :] <= x[:, None]).mean(axis=1), label=display_name(m), **line_style(m))
         ax.set_title(f"map EL {c.map_sun.elevation_deg:.3g}, AZ {c.map_sun.paper_azimuth_deg:.4g}"
                      if c.query_sun.lmst is None else f"query LMST {c.query_sun.lmst}", fontsize=9)
         ax.set_xlim(0, max_error_m)
@@ -90,7 +98,7 @@ def accuracy_plot(rows: list[dict], conditions: list[Condition], matchers: list[
             ys = [accuracy_at([r for r in rows if r["condition"] == c.key and r["matcher"] == m
                                and in_bin(r["altitude_m"], (lo, hi), bins)], threshold_m) for c in order]
             if not all(math.isnan(y) for y in ys):
-                ax.plot(xs, [100 * y for y in ys], "o-", ms=3, color=COLORS.get(m), label=display_name(m))
+                ax.plot(xs, [100 * y for y in ys], marker="o", ms=3, label=display_name(m), **line_style(m))
         if x_marker is not None:
             ax.axvline(x_marker, ls="--", color="gray", lw=1)
         n = len({r["query"] for r in rows if in_bin(r["altitude_m"], (lo, hi), bins)})

@@ -126,6 +126,9 @@ def _summary(folder: Path, rows, exp: Experiment, configs, matchers, bins, plots
                                                           if len(rows) < expected else "") + ".",
         "- Paper column: the paper's @1 m (HiRISE Jezero, 500 queries) where it states one; Geo-LoFTR = "
         "geoloftr, Fine-LoFTR = loftr, SIFT = sift.",
+        *(["- NAME+relight: NAME on the map relit from its render sun to the query's from the product DTM "
+           "(`localize --relight`, docs/relight.md); the paper has no such baseline."]
+          if any("+" in m for m in matchers) else []),
         "",
         "## Accuracy per condition",
         "",

@@ -1,4 +1,5 @@
-"""`mars-mbl bench accuracy | speed | merge`: the paper's experiments and runtime, tables and plots."""
+"""`mars-mbl bench accuracy | speed | render | merge`: the paper's experiments, matcher and render
+runtime, tables and plots."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import typer
 
 from martian_cli.errors import UserError
 
-from .common import console, out, parse_size, user_errors
+from .common import console, out, parse_floats, parse_size, user_errors
 
 
 def _csv(text: str | None) -> list[str] | None:
@@ -30,8 +31,8 @@ def register(app: typer.Typer) -> None:
     from mbl.bench.experiments import EXPERIMENTS, PROTOCOLS
     from mbl.matchers import MATCHERS
 
-    bench = typer.Typer(help="Benchmarks: the paper's accuracy experiments (`accuracy`), runtime (`speed`), "
-                        "merging shards (`merge`).", no_args_is_help=True)
+    bench = typer.Typer(help="Benchmarks: the paper's accuracy experiments (`accuracy`), matcher runtime "
+                        "(`speed`), render speed (`render`), merging shards (`merge`).", no_args_is_help=True)
     app.add_typer(bench, name="bench")
 
     @bench.command("accuracy")
@@ -39,10 +40,13 @@ def register(app: typer.Typer) -> None:
     def accuracy_cmd(
         experiment: str = typer.Option(..., "--experiment", help=f"One of {', '.join(EXPERIMENTS)}. Azimuths in "
                                        "the definitions are the paper's (counterclockwise from east)."),
-        matchers: Optional[str] = typer.Option(None, "--matchers", help=f"Comma-separated, from {', '.join(MATCHERS)}; "
-                                               "default: every one that can run here (loftr/geoloftr need weights)."),
+        matchers: Optional[str] = typer.Option(None, "--matchers", help=f"Comma-separated, from {', '.join(MATCHERS)}, "
+                                               "each also as NAME+relight (the map relit to the query's sun first, "
+                                               "e.g. sift+relight); default: every plain one that can run here "
+                                               "(loftr/geoloftr need weights)."),
         weights: List[str] = typer.Option([], "--weights", help="MATCHER=CHECKPOINT for loftr/geoloftr (repeat the "
-                                          "option for both); default: the shipped checkpoint."),
+                                          "option for both; it serves NAME+relight too); default: the shipped "
+                                          "checkpoint."),
         queries: Optional[int] = typer.Option(None, "--queries", help="Queries per condition (a count); default: "
                                               + ", ".join(f"{k} {p.queries}" for k, p in PROTOCOLS.items()) + "."),
         protocol: str = typer.Option("small", "--protocol", help="small: 576 m site, 6 queries, under an hour per "
@@ -106,6 +110,31 @@ def register(app: typer.Typer) -> None:
         run_speed(out_dir, cfg, threads=threads)
         out.print((out_dir / "speed.md").read_text(), highlight=False, markup=False)
         console.print(f"wrote {out_dir / 'speed.json'} and {out_dir / 'speed.md'}", highlight=False)
+
+    @bench.command("render")
+    @user_errors
+    def render_cmd(
+        site: Optional[Path] = typer.Option(None, "--site", help="Site folder; default: the built-in site."),
+        samples: int = typer.Option(16, "--samples", help="Cycles samples per pixel (a count)."),
+        device: str = typer.Option("auto", "--device", help="auto, cpu or gpu."),
+        frames: int = typer.Option(3, "--frames", help="Observations timed after one warm-up (a count)."),
+        map_px: int = typer.Option(1024, "--map-px", help="Side of the timed central map region, pixels (at most "
+                                   "the site's ortho)."),
+        size: str = typer.Option("640x480", "--size", help="Observation size WIDTHxHEIGHT, pixels (the MARTIAN "
+                                 "lens: 32 mm on an 80 mm sensor)."),
+        altitude: str = typer.Option("64,120", "--altitude", help="Observation altitudes LOW,HIGH above ground, "
+                                     "metres."),
+        out_dir: Path = typer.Option(Path("results/render"), "--out", help="Folder for render_speed.json."),
+    ):
+        """Time MARTIAN renders here: observations per minute and map megapixels per minute, with CPU time
+        and load average."""
+        from mbl.bench.render_speed import run_render_speed, summary_lines
+
+        res = run_render_speed(out_dir, site=site, samples=samples, device=device, frames=frames, map_px=map_px,
+                               size=parse_size(size, "--size"), altitude_m=parse_floats(altitude, 2, "--altitude"))
+        for line in summary_lines(res):
+            out.print(line, highlight=False, soft_wrap=True)
+        console.print(f"wrote {out_dir / 'render_speed.json'}", highlight=False)
 
     @bench.command("merge")
     @user_errors
