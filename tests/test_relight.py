@@ -68,6 +68,13 @@ def test_relighting_to_the_same_sun_is_the_identity(case, name):
     assert conf.dtype == np.float32 and 0.0 <= conf.min() and conf.max() <= 1.0
 
 
+def test_a_zenith_map_sun_relights_without_error(case):
+    """A map lit from overhead has no slope shading to undo (the sun-el benchmark has one at EL 90)."""
+    out, conf = relight(case["map"], case["dtm"], 0.25, (90.0, 0.0), TARGET_SUN)
+    assert out.shape == case["map"].shape and np.isfinite(conf).all()
+    assert out.std() > 0
+
+
 def test_relighting_towards_the_target_sun_correlates_with_the_truth_target(case):
     unrelit = ncc(case["map"], case["target"])
     naive = ncc(relight(case["map"], case["dtm"], 0.25, MAP_SUN, TARGET_SUN, NAIVE)[0], case["target"])
