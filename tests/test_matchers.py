@@ -159,3 +159,11 @@ def test_learned_weights_errors(tmp_path):
     if not shipped_weights():
         with pytest.raises(UserError, match="pass --weights"):
             make_matcher("geoloftr")
+
+
+def test_to_uint8_scales_integer_images_by_their_bit_depth():
+    from mbl.matchers.base import to_uint8
+
+    ten_bit = np.array([[0, 512, 1023]], dtype=np.uint16)  # a 10-bit camera in a 16-bit file
+    assert to_uint8(ten_bit).tolist() == [[0, 128, 255]]
+    assert to_uint8(np.array([[0, 65535]], dtype=np.uint16)).tolist() == [[0, 255]]

@@ -74,14 +74,17 @@ class Matcher:
 
 
 def to_uint8(image: np.ndarray) -> np.ndarray:
-    """Grayscale uint8: 16-bit scaled by 1/257; float read as [0, 1] when its max is <= 1, else [0, 255]."""
+    """Grayscale uint8. Integer images are scaled from the bit depth their maximum implies (a 10- or 12-bit
+    camera often writes 16-bit files; full 16-bit data is scaled by 1/257); float is read as [0, 1] when its
+    max is <= 1, else [0, 255]."""
     img = np.asarray(image)
     if img.ndim == 3:  # a channel axis: the mean of the colour channels (Mars images are near-grey)
         img = img[..., 0] if img.shape[2] == 1 else img[..., :3].mean(axis=2).astype(img.dtype)
     if img.dtype == np.uint8:
         return img
-    if img.dtype == np.uint16:
-        return np.round(img / 257.0).astype(np.uint8)
+    if img.dtype.kind in "ui" and img.size:
+        bits = max(8, int(np.ceil(np.log2(float(img.max()) + 1.0))))
+        return np.clip(np.round(img.astype(np.float64) * (255.0 / (2**bits - 1))), 0, 255).astype(np.uint8)
     f = np.nan_to_num(img.astype(np.float32), nan=0.0)
     if f.size and f.max() <= 1.0:
         f = f * 255.0
