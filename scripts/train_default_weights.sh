@@ -27,3 +27,8 @@ if [ "$STAGE" != data ]; then
   done
   wait
 fi
+if [ "$STAGE" != data ]; then
+  # ship the best validation checkpoints (model only: no optimiser state)
+  cp "$OUT/runs/geoloftr/best.pt" geoloftr/weights/geoloftr_compact.pt
+  cp "$OUT/runs/loftr/best.pt" geoloftr/weights/loftr_compact.pt
+fi
