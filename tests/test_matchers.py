@@ -10,7 +10,7 @@ import pytest
 from scipy.ndimage import gaussian_filter
 
 from martian_cli.errors import UserError
-from mbl.matchers import MATCHERS, default_matcher, make_matcher, shipped_weights
+from mbl.matchers import MATCHERS, make_matcher, shipped_weights
 from mbl.matchers.base import Matches, to_uint8
 from mbl.matchers.disk_lightglue import KeypointLightGlue
 
@@ -48,11 +48,6 @@ def test_registry_names_every_matcher():
     assert make_matcher("sift").name == "sift"
     with pytest.raises(UserError, match="unknown matcher 'orb'"):
         make_matcher("orb")
-
-
-def test_default_is_geoloftr_only_with_shipped_weights():
-    assert default_matcher() == ("geoloftr" if any(p.name.startswith("geoloftr") for p in shipped_weights())
-                                 else "sift")
 
 
 @pytest.mark.parametrize("name", ["sift", "disk-lg", "aliked-lg"])

@@ -17,8 +17,8 @@ def register(app: typer.Typer) -> None:
     from mbl.matchers import MATCHERS, default_matcher
 
     default = default_matcher()
-    default_note = ("geoloftr (shipped weights)" if default == "geoloftr"
-                    else "sift, because no Geo-LoFTR weights are shipped yet (geoloftr/weights/*.pt)")
+    default_note = (f"{default}: the shipped compact Geo-LoFTR is CPU-trained briefly and localizes fewer "
+                    "benchmark queries than SIFT (docs/results.md); pass --matcher geoloftr to use it")
 
     @app.command("localize")
     @user_errors

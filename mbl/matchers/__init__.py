@@ -20,12 +20,15 @@ def shipped_weights() -> list[Path]:
     return sorted(p for root in roots if root.is_dir() for p in root.glob("*.pt"))
 
 
-def default_matcher() -> str:
-    """geoloftr once a shipped Geo-LoFTR checkpoint exists (geoloftr/weights/geoloftr*.pt), else sift.
+# SIFT stays the default while the shipped Geo-LoFTR is the short CPU-trained compact model: on the
+# benchmark renders it localizes fewer queries than SIFT (docs/results.md, docs/models.md). Switch this
+# to "geoloftr" when weights trained at the paper's scale ship.
+DEFAULT_MATCHER = "sift"
 
-    Decided by file name so that starting the CLI does not import torch to open the checkpoint.
-    """
-    return "geoloftr" if any(p.name.startswith("geoloftr") for p in shipped_weights()) else "sift"
+
+def default_matcher() -> str:
+    """The matcher `localize` uses when none is named (see DEFAULT_MATCHER)."""
+    return DEFAULT_MATCHER
 
 
 def make_matcher(name: str, weights: str | None = None, device=None) -> Matcher:
