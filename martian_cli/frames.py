@@ -208,6 +208,32 @@ class PinholeCamera:
         return pc @ np.asarray(R_world_from_cam).T + np.asarray(center_world)
 
 
+def camera_from_dict(d: dict, where: str = "camera") -> PinholeCamera:
+    """A pinhole camera from JSON: {"model": "pinhole", width, height, fx, fy, cx, cy}, or width, height with
+    K (3x3) or focal_mm + sensor_mm; a render sidecar holding such a block under "camera" works too."""
+    from .errors import UserError
+
+    if isinstance(d.get("camera"), dict):
+        d = d["camera"]
+    try:
+        if d.get("model", "pinhole") != "pinhole":
+            raise UserError(f"{where}: camera model {d['model']!r} is not supported; give a pinhole camera")
+        if all(k in d for k in ("fx", "fy", "cx", "cy")):
+            cam = PinholeCamera.from_dict(d)
+        elif "K" in d:
+            K = np.asarray(d["K"], dtype=np.float64).reshape(3, 3)
+            cam = PinholeCamera(int(d["width"]), int(d["height"]), K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+        else:
+            cam = PinholeCamera.from_lens(int(d["width"]), int(d["height"]), float(d["focal_mm"]),
+                                          float(d["sensor_mm"]))
+    except (KeyError, TypeError, ValueError):
+        raise UserError(f'{where}: no camera intrinsics; expected {{"model": "pinhole", "width", "height", '
+                        '"fx", "fy", "cx", "cy"}, or width, height, focal_mm, sensor_mm') from None
+    if not (cam.fx > 0 and cam.fy > 0 and cam.width > 0 and cam.height > 0):
+        raise UserError(f"{where}: focal lengths and image size must be positive")
+    return cam
+
+
 # The MARTIAN query camera (the paper's renderer): 640x480, 32 mm lens, 80 mm sensor.
 MARTIAN_CAMERA = PinholeCamera.from_lens(640, 480, 32.0, 80.0)
 

@@ -25,7 +25,15 @@ from scipy import ndimage
 from .blender import SUN_ANGLE_DEG, BlenderScene, HeightField, RenderSettings, Texture
 from .errors import UserError
 from .fileio import Manifest, atomic_path, parse_shard, write_json
-from .frames import MARTIAN_CAMERA, Grid, PinholeCamera, compass_to_paper_az, paper_to_compass_az, rotation_from_ypr
+from .frames import (
+    MARTIAN_CAMERA,
+    Grid,
+    PinholeCamera,
+    camera_from_dict,
+    compass_to_paper_az,
+    paper_to_compass_az,
+    rotation_from_ypr,
+)
 from .geotiff import Raster, read_grid, write_geotiff
 from .site import Site, load_site, sample_bilinear, sample_pixels
 from .sun import MEAN_IRRADIANCE_W_M2
@@ -655,18 +663,6 @@ _TOML_KEYS = {
 }
 _RANGES = ("altitude_m", "yaw_deg", "pitch_deg", "roll_deg", "obs_sun_el_deg", "obs_sun_az_deg")
 _LISTS = ("map_sun_el_deg", "map_sun_az_deg")
-
-
-def camera_from_dict(d: dict) -> PinholeCamera:
-    """A camera block {"model": "pinhole", width, height, fx, fy, cx, cy} or {width, height, focal_mm,
-    sensor_mm}; a query JSON (with a "camera" block) works too."""
-    d = d.get("camera", d)
-    try:
-        if "fx" in d:
-            return PinholeCamera.from_dict(d)
-        return PinholeCamera.from_lens(int(d["width"]), int(d["height"]), float(d["focal_mm"]), float(d["sensor_mm"]))
-    except (KeyError, TypeError, ValueError) as exc:
-        raise UserError(f"camera {d}: need width, height and fx, fy, cx, cy (pixels) or focal_mm, sensor_mm ({exc})") from None
 
 
 def dataset_config(path: str | os.PathLike | None = None, **overrides) -> DatasetConfig:

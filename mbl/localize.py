@@ -28,7 +28,7 @@ import numpy as np
 
 from martian_cli.errors import UserError
 from martian_cli.fileio import atomic_path, read_json, write_json
-from martian_cli.frames import Grid, PinholeCamera
+from martian_cli.frames import Grid, PinholeCamera, camera_from_dict
 from martian_cli.geotiff import Raster, read_geotiff, read_grid
 from martian_cli.relight import RelightConfig, check_sun, map_sun_from_metadata
 from martian_cli.relight import relight as relight_image
@@ -82,28 +82,6 @@ def read_query(path: str | os.PathLike) -> np.ndarray:
     if img is None:
         raise UserError(f"{path}: not a readable image (PNG or TIFF expected)")
     return to_uint8(img)
-
-
-def camera_from_dict(d: dict, where: str) -> PinholeCamera:
-    """{"model": "pinhole", width, height, fx, fy, cx, cy}, a sidecar holding it under "camera", or K + size."""
-    if isinstance(d.get("camera"), dict):
-        d = d["camera"]
-    try:
-        if all(k in d for k in ("fx", "fy", "cx", "cy")):
-            if d.get("model", "pinhole") != "pinhole":
-                raise UserError(f"{where}: camera model {d['model']!r} is not supported; give a pinhole camera")
-            cam = PinholeCamera.from_dict(d)
-        elif "K" in d:
-            K = np.asarray(d["K"], dtype=np.float64).reshape(3, 3)
-            cam = PinholeCamera(int(d["width"]), int(d["height"]), K[0, 0], K[1, 1], K[0, 2], K[1, 2])
-        else:
-            raise KeyError("fx")
-    except (KeyError, TypeError, ValueError):
-        raise UserError(f'{where}: no camera intrinsics; expected {{"model": "pinhole", "width", "height", '
-                        '"fx", "fy", "cx", "cy"}') from None
-    if not (cam.fx > 0 and cam.fy > 0 and cam.width > 0 and cam.height > 0):
-        raise UserError(f"{where}: focal lengths and image size must be positive")
-    return cam
 
 
 def load_camera(camera, query_path: str | os.PathLike | None) -> PinholeCamera:

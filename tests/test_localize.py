@@ -19,14 +19,14 @@ from typer.testing import CliRunner
 
 from martian_cli.errors import UserError
 from martian_cli.fileio import write_json
-from martian_cli.frames import MARTIAN_CAMERA, Grid, MarsCRS, rotation_from_ypr
+from martian_cli.frames import MARTIAN_CAMERA, Grid, MarsCRS, camera_from_dict, rotation_from_ypr
 from martian_cli.geotiff import read_grid, write_geotiff
 from martian_cli.site import resample_to, sample_bilinear
 from martian_cli.synth import ORTHO_DN_PER_ALBEDO
 from mbl.cache import FeatureCache
 from mbl.cli import app
 from mbl.geometry import intersect_terrain
-from mbl.localize import LocalizeConfig, camera_from_dict, localize, prepare_query, select_confident
+from mbl.localize import LocalizeConfig, localize, prepare_query, select_confident
 from mbl.matchers import make_matcher
 from mbl.search import Window
 

@@ -9,8 +9,8 @@ import typer
 
 from martian_cli.blender import RenderSettings
 from martian_cli.errors import UserError
-from martian_cli.frames import PinholeCamera
-from martian_cli.render import MapRequest, ObservationRequest, camera_from_dict, dataset_config, render, render_dataset
+from martian_cli.frames import PinholeCamera, camera_from_dict
+from martian_cli.render import MapRequest, ObservationRequest, dataset_config, render, render_dataset
 
 from .common import out, parse_floats, parse_size, user_errors
 
@@ -27,7 +27,7 @@ def _camera(camera: str | None, size: str, focal: float, sensor: float) -> Pinho
         return PinholeCamera.from_lens(w, h, focal, sensor)
     p = Path(camera)
     try:
-        return camera_from_dict(json.loads(p.read_text()))
+        return camera_from_dict(json.loads(p.read_text()), str(p))
     except FileNotFoundError:
         raise UserError(f"--camera {camera}: no such file") from None
     except json.JSONDecodeError as exc:
