@@ -37,6 +37,18 @@ def write_json(path: str | os.PathLike, obj) -> None:
         tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
 
 
+def check_file(path: str | os.PathLike, what: str = "a file") -> Path:
+    """An existing file, or a one-line UserError saying what is there instead."""
+    from .errors import UserError
+
+    path = Path(path)
+    if not path.exists():
+        raise UserError(f"{path}: no such file")
+    if path.is_dir():
+        raise UserError(f"{path}: is a folder, expected {what}")
+    return path
+
+
 def read_json(path: str | os.PathLike):
     return json.loads(Path(path).read_text())
 

@@ -17,7 +17,7 @@ import numpy as np
 import tifffile
 
 from .errors import UserError
-from .fileio import atomic_path
+from .fileio import atomic_path, check_file
 from .frames import MARS_RADIUS_M, Grid, MarsCRS
 
 TAG_PIXEL_SCALE, TAG_TIEPOINT, TAG_TRANSFORM = 33550, 33922, 34264
@@ -109,18 +109,9 @@ def write_geotiff(path: str | os.PathLike, data: np.ndarray, grid: Grid) -> Path
     return path
 
 
-def _check_file(path) -> Path:
-    path = Path(path)
-    if not path.exists():
-        raise UserError(f"{path}: no such file")
-    if path.is_dir():
-        raise UserError(f"{path}: is a folder, expected a GeoTIFF file")
-    return path
-
-
 def read_grid(path: str | os.PathLike) -> Grid:
     """Georeferencing of a GeoTIFF without reading its pixels."""
-    path = _check_file(path)
+    path = check_file(path, "a GeoTIFF file")
     try:
         with tifffile.TiffFile(path) as tif:
             return _grid_of(tif.pages[0], path)
@@ -186,7 +177,7 @@ def read_geotiff(path: str | os.PathLike, window: tuple[int, int, int, int] | No
     Windows of tiled or striped files decode only the segments they touch, so multi-GB mosaics can be
     cropped on a laptop. Float rasters come back as float32 with no-data as NaN.
     """
-    path = _check_file(path)
+    path = check_file(path, "a GeoTIFF file")
     try:
         tif = tifffile.TiffFile(path)
     except tifffile.TiffFileError as exc:

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import UserError
+from .fileio import check_file
 from .frames import Grid, MarsCRS
 from .geotiff import Raster
 
@@ -183,18 +184,9 @@ def parse_pds3_label(text: str, path: str | os.PathLike = "label") -> PDSObject:
     return root
 
 
-def _check_file(path, what: str) -> Path:
-    path = Path(path)
-    if not path.exists():
-        raise UserError(f"{path}: no such file")
-    if path.is_dir():
-        raise UserError(f"{path}: is a folder, expected {what}")
-    return path
-
-
 def read_pds3_label(path: str | os.PathLike) -> PDSObject:
     """The label of a PDS3 file: embedded at the start of an .IMG, or a detached .LBL."""
-    path = _check_file(path, "a PDS3 file")
+    path = check_file(path, "a PDS3 file")
     head, m = b"", None
     with open(path, "rb") as fh:
         # read in chunks until the END line: the label is a few kB, the image behind it may be GBs
@@ -326,7 +318,7 @@ def read_hirise_dtm(path: str | os.PathLike, window: tuple[int, int, int, int] |
     Elevation = value * SCALING_FACTOR + OFFSET (metres above the areoid), float32; the special values
     0xFF7FFFFB..0xFF7FFFFF and values outside VALID_MINIMUM..VALID_MAXIMUM are NaN.
     """
-    path = _check_file(path, "a HiRISE DTM .IMG")
+    path = check_file(path, "a HiRISE DTM .IMG")
     label = read_pds3_label(path)
     grid = label_grid(label, path)
     image = _image_object(label, path)
@@ -438,7 +430,7 @@ def read_hirise_ortho(jp2: str | os.PathLike, lbl: str | os.PathLike | None = No
     no-data convention as the DTM. With rasterio installed GDAL decodes only the window; otherwise
     Pillow decodes the whole image (about 1 s per 3 Mpx here, and memory for all of it) and cuts.
     """
-    jp2 = _check_file(jp2, "a HiRISE ortho .JP2")
+    jp2 = check_file(jp2, "a HiRISE ortho .JP2")
     lbl, label = product_label(jp2, lbl)
     grid = label_grid(label, lbl)
     image = _image_object(label, lbl)
@@ -455,7 +447,7 @@ def read_hirise_ortho(jp2: str | os.PathLike, lbl: str | os.PathLike | None = No
 
 def product_label(path: str | os.PathLike, lbl: str | os.PathLike | None = None) -> tuple[Path, PDSObject]:
     """(label file, parsed label) of a HiRISE product: the .IMG itself, or the .LBL of an ortho .JP2."""
-    path = _check_file(path, "a HiRISE product")
+    path = check_file(path, "a HiRISE product")
     if path.suffix.lower() == ".jp2":
-        path = _check_file(lbl, "a PDS3 .LBL") if lbl is not None else ortho_label_path(path)
+        path = check_file(lbl, "a PDS3 .LBL") if lbl is not None else ortho_label_path(path)
     return path, read_pds3_label(path)
