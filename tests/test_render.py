@@ -11,6 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from martian_cli.blender import RenderSettings
+from martian_cli.dataset import dataset_config, map_suns
 from martian_cli.errors import UserError
 from martian_cli.frames import MARS_RADIUS_M, Grid, MarsCRS, PinholeCamera
 from martian_cli.geotiff import Raster, read_geotiff
@@ -19,9 +20,7 @@ from martian_cli.render import (
     ObservationRequest,
     SiteRenderer,
     coarser_spacing,
-    dataset_config,
     make_sun,
-    map_suns,
     mesh_spacing,
     render,
     sample_lattice,

@@ -8,9 +8,10 @@ from pathlib import Path
 import typer
 
 from martian_cli.blender import RenderSettings
+from martian_cli.dataset import dataset_config, render_dataset
 from martian_cli.errors import UserError
 from martian_cli.frames import PinholeCamera, camera_from_dict
-from martian_cli.render import MapRequest, ObservationRequest, dataset_config, render, render_dataset
+from martian_cli.render import MapRequest, ObservationRequest, render
 
 from .common import out, parse_floats, parse_size, user_errors
 
