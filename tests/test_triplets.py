@@ -19,6 +19,7 @@ from typer.testing import CliRunner
 
 from geoloftr import triplets as tp
 from geoloftr import warp
+from geoloftr.supervision import coarse_matches
 from martian_cli.fileio import write_json
 from martian_cli.frames import Grid, PinholeCamera, rotation_from_ypr
 from martian_cli.geotiff import write_geotiff
@@ -220,7 +221,7 @@ def test_dataset_batches_feed_coarse_supervision(made):
     assert batch["image0"].shape == (3, 1, 120, 160) and batch["image0"].dtype == torch.float32
     assert batch["depth1"].shape == (3, 1, 120, 160) and torch.isfinite(batch["depth1"]).all()
     assert 0 <= batch["image1"].min() and batch["image1"].max() <= 1
-    b_ids, i_ids, j_ids = warp.coarse_matches(batch, scale=8)
+    b_ids, i_ids, j_ids = coarse_matches(batch)
     for b in range(3):
         assert (b_ids == b).sum() > 10
 
@@ -368,4 +369,4 @@ def test_real_renders_round_trip_and_overlap(real_triplets):
         err, kept = round_trip_errors(a, rng)
         assert kept > 0.98 and np.percentile(err, 99.5) < 0.5
         assert abs(measured_overlap(a) - e["overlap"]) <= 0.02, e
-        assert len(warp.coarse_matches(a)[0]) > 40
+        assert len(coarse_matches(a)[0]) > 40

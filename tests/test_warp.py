@@ -11,6 +11,8 @@ import pytest
 import torch
 
 from geoloftr import warp
+from geoloftr.model import coarse_cell_pixels
+from geoloftr.supervision import coarse_matches
 from martian_cli.frames import PinholeCamera, rotation_from_ypr
 from martian_cli.site import sample_pixels
 
@@ -152,10 +154,10 @@ def test_occluded_window_points_are_rejected(scene):
 
 def test_coarse_matches_are_mutual_and_batch_consistent(scene):
     sample, *_ = scene
-    i_ids, j_ids = warp.coarse_matches(sample, scale=8)
+    i_ids, j_ids = coarse_matches(sample)
     assert len(i_ids) > 20
-    grid0 = warp.coarse_grid(120, 160, 8)
-    grid1 = warp.coarse_grid(120, 160, 8)
+    grid0 = coarse_cell_pixels((15, 20), dtype=torch.float64)
+    grid1 = coarse_cell_pixels((15, 20), dtype=torch.float64)
     uv1, _ = warp.warp_query_to_window(sample, grid0[i_ids])
     assert (np.abs(uv1.numpy() - grid1[j_ids].numpy()) <= 4.0 + 1e-6).all()  # lands in cell j
     uv0, _ = warp.warp_window_to_query(sample, grid1[j_ids])
@@ -165,8 +167,8 @@ def test_coarse_matches_are_mutual_and_batch_consistent(scene):
     other, *_ = make_sample(pitch=0.0, yaw=-20.0, altitude=70.0, xy=(40.0, -30.0))
     batch = {k: torch.stack([torch.as_tensor(np.asarray(a[k], dtype=np.float32)) for a in (sample, other)])
              for k in warp.GEOMETRY_KEYS}
-    b_ids, bi, bj = warp.coarse_matches(batch, scale=8)
-    i2, j2 = warp.coarse_matches(other, scale=8)
+    b_ids, bi, bj = coarse_matches(batch)
+    i2, j2 = coarse_matches(other)
     assert torch.equal(bi[b_ids == 0], i_ids) and torch.equal(bj[b_ids == 0], j_ids)
     assert torch.equal(bi[b_ids == 1], i2) and torch.equal(bj[b_ids == 1], j2)
 
@@ -174,7 +176,7 @@ def test_coarse_matches_are_mutual_and_batch_consistent(scene):
 def test_no_depth_means_no_match(scene):
     sample, *_ = scene
     blind = dict(sample, depth0=np.full_like(sample["depth0"], np.nan))
-    i_ids, _ = warp.coarse_matches(blind)
+    i_ids, _ = coarse_matches(blind)
     assert len(i_ids) == 0
     _, valid = warp.warp_window_to_query(blind, image_grid(160, 120)[::50])
     assert not valid.any()
