@@ -1,6 +1,5 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
-export XDG_CACHE_HOME ?= $(CURDIR)/.cache
 
 .PHONY: install test demo lint clean
 
@@ -24,4 +23,4 @@ lint: install
 	$(VENV)/bin/ruff check martian_cli geoloftr mbl tests
 
 clean:
-	rm -rf $(VENV) .cache .pytest_cache mars-mbl-out
+	rm -rf $(VENV) .pytest_cache mars-mbl-out
