@@ -33,7 +33,7 @@ from .frames import (
     rotation_from_ypr,
 )
 from .geotiff import Raster, read_grid, write_geotiff
-from .site import Site, load_site, sample_bilinear, sample_pixels
+from .site import Site, load_site, resample_to, sample_bilinear
 from .sun import MEAN_IRRADIANCE_W_M2
 
 AZ_CONVENTIONS = ("compass", "martian")
@@ -166,22 +166,6 @@ def sample_lattice(raster: Raster, bounds, spacing: float) -> HeightField:
         if nan.any():
             z[ndimage.map_coordinates(nan.astype(np.float32), [R, C], order=1, mode="nearest") > 0] = np.nan
     return HeightField(z, xc0 + i0 * spacing, yc0 - j0 * spacing, spacing)
-
-
-def resample_held(raster: Raster, grid: Grid) -> np.ndarray:
-    """Bilinear NaN-aware resampling onto `grid`, holding edge values out to the raster's pixel edges
-    (pixel-is-area: the outer half pixel has data too); NaN beyond them."""
-    if not raster.grid.crs.same_as(grid.crs):
-        raise UserError("rasters are in different CRSs; reproject one onto the other first")
-    x, _ = grid.pixel_to_world(np.arange(grid.width), 0)
-    _, y = grid.pixel_to_world(0, np.arange(grid.height))
-    cc, rr = raster.grid.world_to_pixel(x, y)
-    C, R = np.meshgrid(cc, rr)
-    h, w = raster.data.shape
-    Cc, Rc = np.clip(C, 0, w - 1), np.clip(R, 0, h - 1)
-    z = sample_pixels(raster.data, Cc, Rc)
-    z[(np.abs(Cc - C) > 0.5) | (np.abs(Rc - R) > 0.5)] = np.nan
-    return z.astype(np.float32)
 
 
 def reflectance(data: np.ndarray) -> np.ndarray:
@@ -348,7 +332,7 @@ class SiteRenderer:
                 truth[r0:r0 + t.height, c0:c0 + t.width] = f.depth
                 if progress is not None:
                     progress(t.width * t.height)
-        product = (self.z_top - resample_held(self.dtm, grid)).astype(np.float32)
+        product = (self.z_top - resample_to(self.dtm, grid, hold_edges=True)).astype(np.float32)
         return {"radiance": radiance, "truth_depth": truth, "depth": product, "grid": grid,
                 "mesh_spacing_m": spacing, "tile_px": tile_px}
 

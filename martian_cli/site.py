@@ -154,14 +154,49 @@ def sample_pixels(data: np.ndarray, col, row) -> np.ndarray:
     return np.where(inside, v, np.nan)
 
 
-def resample_to(raster: Raster, grid: Grid) -> np.ndarray:
-    """Bilinear NaN-aware resampling of a raster onto another grid of the same CRS."""
-    if not raster.grid.crs.same_as(grid.crs):
-        raise UserError("rasters are in different CRSs; reproject one onto the other first")
-    cols = np.arange(grid.width)
-    rows = np.arange(grid.height)
-    x, _ = grid.pixel_to_world(cols, 0)
-    _, y = grid.pixel_to_world(0, rows)
-    cc, rr = raster.grid.world_to_pixel(x, y)
-    C, R = np.meshgrid(cc, rr)
-    return sample_pixels(raster.data, C, R).astype(np.float32)
+RESAMPLE_BLOCK_PIXELS = 1 << 22  # resample in row blocks of ~4 Mpx to bound memory
+
+
+def resample_to(raster: Raster, grid: Grid, hold_edges: bool = False, label: str | None = None) -> np.ndarray:
+    """`raster` on `grid` (float32), bilinear and NaN-aware, across Mars equirectangular CRSs.
+
+    Where target pixel centres fall on source centres the pixels are copied (no NaN spreads from
+    neighbours). hold_edges: the raster's outer half pixel (pixel-is-area) holds its edge values, NaN
+    beyond; otherwise NaN outside the source centres. Row blocks bound memory; `label` shows a progress
+    bar on large jobs.
+    """
+    src = raster.grid
+    x, _ = grid.pixel_to_world(np.arange(grid.width), 0)
+    _, y = grid.pixel_to_world(0, np.arange(grid.height))
+    if not src.crs.same_as(grid.crs):
+        _, lon = grid.crs.to_latlon(x, 0.0)
+        lat, _ = grid.crs.to_latlon(0.0, y)
+        x, _ = src.crs.from_latlon(0.0, lon)
+        _, y = src.crs.from_latlon(lat, 0.0)
+    cols, _ = src.world_to_pixel(x, 0.0)
+    _, rows = src.world_to_pixel(0.0, y)
+    if hold_edges:
+        far = (np.abs(np.clip(cols, 0, src.width - 1) - cols) > 0.5)[None, :] | \
+              (np.abs(np.clip(rows, 0, src.height - 1) - rows) > 0.5)[:, None]
+        cols, rows = np.clip(cols, 0, src.width - 1), np.clip(rows, 0, src.height - 1)
+    ci, ri = np.rint(cols), np.rint(rows)
+    if np.allclose(cols, ci, rtol=0, atol=1e-6) and np.allclose(rows, ri, rtol=0, atol=1e-6):
+        out = np.full(grid.shape, np.nan, dtype=np.float32)
+        ok_c = (ci >= 0) & (ci < src.width)
+        ok_r = (ri >= 0) & (ri < src.height)
+        out[np.ix_(ok_r, ok_c)] = raster.data[np.ix_(ri[ok_r].astype(np.int64), ci[ok_c].astype(np.int64))]
+    else:
+        from rich.console import Console
+        from rich.progress import track
+
+        data = raster.data.astype(np.float64, copy=False)  # once, not per block
+        out = np.empty(grid.shape, dtype=np.float32)
+        block = max(1, RESAMPLE_BLOCK_PIXELS // grid.width)
+        starts = range(0, grid.height, block)
+        for r in track(starts, description=label or "resampling", disable=label is None or len(starts) < 8,
+                       transient=True, console=Console(stderr=True)):
+            C, R = np.meshgrid(cols, rows[r:r + block])
+            out[r:r + block] = sample_pixels(data, C, R)
+    if hold_edges:
+        out[far] = np.nan
+    return out

@@ -16,17 +16,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from rich.console import Console
-from rich.progress import track
 
 from .errors import UserError
 from .frames import Grid, MarsCRS
 from .geotiff import Raster, read_geotiff, read_grid
 from .hirise import label_grid, product_label, read_hirise_dtm, read_hirise_ortho
-from .site import SITE_FILES, Site, sample_pixels, write_site
+from .site import SITE_FILES, Site, resample_to, write_site
 
 _SITE_ENTRIES = {"site.json"} | {rel.split("/")[0] for rel, _ in SITE_FILES.values()}
-_BLOCK_PIXELS = 1 << 22  # resample in row blocks of ~4 Mpx to bound memory
 
 
 @dataclass
@@ -165,40 +162,6 @@ def site_grids(dtm_grid: Grid, ortho_grid: Grid, center_latlon=None, size_m: flo
     return Grid(x0, y0, post, nx, ny, crs), Grid(x0, y0, res, nx * k, ny * k, crs)
 
 
-def resample_onto(raster: Raster, grid: Grid, label: str = "resampling") -> np.ndarray:
-    """`raster` on `grid` (float32, NaN outside or next to no-data), across Mars equirectangular CRSs.
-
-    Where the target pixel centres fall on source pixel centres the pixels are copied; otherwise
-    bilinear, in row blocks so large crops stay within memory.
-    """
-    src = raster.grid
-    x, _ = grid.pixel_to_world(np.arange(grid.width), 0)
-    _, y = grid.pixel_to_world(0, np.arange(grid.height))
-    if not src.crs.same_as(grid.crs):
-        _, lon = grid.crs.to_latlon(x, 0.0)
-        lat, _ = grid.crs.to_latlon(0.0, y)
-        x, _ = src.crs.from_latlon(0.0, lon)
-        _, y = src.crs.from_latlon(lat, 0.0)
-    cols, _ = src.world_to_pixel(x, 0.0)
-    _, rows = src.world_to_pixel(0.0, y)
-    ci, ri = np.rint(cols), np.rint(rows)
-    if np.allclose(cols, ci, rtol=0, atol=1e-6) and np.allclose(rows, ri, rtol=0, atol=1e-6):
-        out = np.full(grid.shape, np.nan, dtype=np.float32)
-        ok_c = (ci >= 0) & (ci < src.width)
-        ok_r = (ri >= 0) & (ri < src.height)
-        out[np.ix_(ok_r, ok_c)] = raster.data[np.ix_(ri[ok_r].astype(np.int64), ci[ok_c].astype(np.int64))]
-        return out
-    data = raster.data.astype(np.float64, copy=False)  # once, not per block
-    out = np.empty(grid.shape, dtype=np.float32)
-    block = max(1, _BLOCK_PIXELS // grid.width)
-    starts = range(0, grid.height, block)
-    for r in track(starts, description=label, disable=len(starts) < 8, transient=True,
-                   console=Console(stderr=True)):
-        C, R = np.meshgrid(cols, rows[r:r + block])
-        out[r:r + block] = sample_pixels(data, C, R)
-    return out
-
-
 def _read_covering(product: Product, grid: Grid) -> Raster:
     """The product's pixels under `grid`, plus one pixel of margin for bilinear neighbours."""
     window = grid_window(product.grid, bounds_in(grid.bounds, grid.crs, product.grid.crs), pad=1)
@@ -222,11 +185,11 @@ def import_site(dtm_path: str | os.PathLike, ortho_path: str | os.PathLike, out_
     ortho = open_product(ortho_path, "ortho")
     dtm_grid, ortho_grid = site_grids(dtm.grid, ortho.grid, center_latlon, size_m)
 
-    dtm_data = resample_onto(_read_covering(dtm, dtm_grid), dtm_grid, "resampling DTM")
+    dtm_data = resample_to(_read_covering(dtm, dtm_grid), dtm_grid, label="resampling DTM")
     if not np.isfinite(dtm_data).any():
         raise UserError(f"{dtm.path}: the DTM has no valid elevation in the crop (all no-data); choose a "
                         "crop inside its valid area")
-    ortho_data = resample_onto(_read_covering(ortho, ortho_grid), ortho_grid, "resampling ortho")
+    ortho_data = resample_to(_read_covering(ortho, ortho_grid), ortho_grid, label="resampling ortho")
     if not np.isfinite(ortho_data).any():
         raise UserError(f"{ortho.path}: the ortho has no valid pixels in the crop (all no-data); choose a "
                         "crop inside its valid area")
