@@ -33,6 +33,7 @@ back to world coordinates. About 1.1-1.3 MB per 640x480 triplet.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 import zipfile
@@ -48,6 +49,8 @@ from martian_cli.errors import UserError
 from martian_cli.fileio import Manifest, atomic_path, parse_shard, read_json
 from martian_cli.frames import Grid, PinholeCamera
 from martian_cli.geotiff import read_geotiff, read_grid
+from martian_cli.relight import RelightConfig
+from martian_cli.relight import relight as relight_image
 
 from . import warp
 
@@ -292,8 +295,10 @@ def split_of(query_id: str, val_fraction: float) -> str:
 
 
 def sample_windows(pq: PreparedQuery, m: MapRender, k: int, min_overlap: float,
-                   altitude_range: tuple[float, float], rng: np.random.Generator) -> list[dict]:
-    """Up to k windows of map m overlapping the query footprint by >= min_overlap, with arrays."""
+                   altitude_range: tuple[float, float], rng: np.random.Generator,
+                   relit: bool = False) -> list[dict]:
+    """Up to k windows of map m overlapping the query footprint by >= min_overlap, with arrays;
+    relit: the window image re-shaded from the map's sun to the query's (`window_image`)."""
     width, height = pq.camera.width, pq.camera.height
     grid, res = m.grid, m.grid.res
     fp = pq.footprint
@@ -327,16 +332,34 @@ def sample_windows(pq: PreparedQuery, m: MapRender, k: int, min_overlap: float,
             truth = quantize_depth(resample_centres(read_geotiff(m.truth_depth_path, window).data, width, height))
             if np.isnan(product).mean() > MAX_INVALID_DEPTH or np.isnan(truth).mean() > MAX_INVALID_DEPTH:
                 continue
-            out.append(_triplet_arrays(pq, m, window, product, truth) | {"overlap": ov})
+            out.append(_triplet_arrays(pq, m, window, product, truth, relit) | {"overlap": ov})
             break
     return out
 
 
-def _triplet_arrays(pq: PreparedQuery, m: MapRender, window, product: np.ndarray, truth: np.ndarray) -> dict:
+def window_image(m: MapRender, window, relight_to: tuple[float, float] | None = None) -> np.ndarray:
+    """The map's pixels in `window` (col0, row0, width, height); with `relight_to` (EL, AZ degrees),
+    re-shaded from the map's sun to that one from the map's product DTM, as `localize --relight` does
+    at flight time (the relit area carries a margin, as cast shadows and filters reach in from outside)."""
+    if relight_to is None:
+        return read_geotiff(m.image_path, window).data
+    col0, row0, w_px, h_px = window
+    cfg = RelightConfig()
+    pad = math.ceil(cfg.reach_m / m.grid.res)
+    c0, r0 = max(0, col0 - pad), max(0, row0 - pad)
+    c1, r1 = min(m.grid.width, col0 + w_px + pad), min(m.grid.height, row0 + h_px + pad)
+    area = (c0, r0, c1 - c0, r1 - r0)
+    elevation = m.z_top - read_geotiff(m.depth_path, area).data.astype(np.float32)
+    relit, _ = relight_image(read_geotiff(m.image_path, area).data, elevation, m.grid.res, m.sun, relight_to, cfg)
+    return relit[row0 - r0:row0 - r0 + h_px, col0 - c0:col0 - c0 + w_px]
+
+
+def _triplet_arrays(pq: PreparedQuery, m: MapRender, window, product: np.ndarray, truth: np.ndarray,
+                    relit: bool = False) -> dict:
     width, height = pq.camera.width, pq.camera.height
     col0, row0, w_px, h_px = window
     grid = m.grid
-    image1 = resize_image(to_uint8(read_geotiff(m.image_path, window).data), width, height)
+    image1 = resize_image(to_uint8(window_image(m, window, pq.render.sun if relit else None)), width, height)
     origin = np.array([grid.x0 + col0 * grid.res, grid.y0 - row0 * grid.res, m.z_top])
     peak = np.nanmax(product)
     return {
@@ -359,8 +382,12 @@ def _triplet_arrays(pq: PreparedQuery, m: MapRender, window, product: np.ndarray
 def make_triplets(renders: str | Path, out: str | Path, *, size: tuple[int, int] = (640, 480),
                   windows_per_query: int = 2, min_overlap: float = 0.25, sun_offsets: str | None = None,
                   altitude_range: tuple[float, float] = (64.0, 200.0), seed: int = 0, shard: str | None = None,
-                  val_fraction: float = 0.02, per_file: int = 256, progress: bool = True) -> dict:
+                  val_fraction: float = 0.02, per_file: int = 256, relight: bool = False,
+                  progress: bool = True) -> dict:
     """Write triplets for every (query, map) pair into `out`; returns a summary.
+
+    relight: I_B is the map window relit to the query's sun from the map's product DTM (issue 7: train
+    Geo-LoFTR for `localize --relight`), not the map as rendered.
 
     Everything is checked before anything is written; a rerun resumes (parts already listed in the
     manifest are skipped), and must use the same settings.
@@ -392,6 +419,8 @@ def make_triplets(renders: str | Path, out: str | Path, *, size: tuple[int, int]
             "min_overlap": min_overlap, "sun_offsets": [list(el_r), list(az_r)],
             "altitude_range": list(altitude_range), "seed": seed, "val_fraction": val_fraction,
             "per_file": per_file}
+    if relight:  # recorded only when on, so folders made before the option still resume
+        meta["relight"] = {"enabled": True, "config": dataclasses.asdict(RelightConfig())}
     done = _check_resume(out, meta)
 
     per_part = max(1, per_file // windows_per_query)
@@ -413,7 +442,8 @@ def make_triplets(renders: str | Path, out: str | Path, *, size: tuple[int, int]
                     if q.id not in cache:
                         cache = {q.id: prepare_query(q, width, height)}  # pairs are query-major
                     rng = np.random.default_rng(_seed_of(seed, q.id, m.name))
-                    found = sample_windows(cache[q.id], m, windows_per_query, min_overlap, altitude_range, rng)
+                    found = sample_windows(cache[q.id], m, windows_per_query, min_overlap, altitude_range, rng,
+                                           relight)
                     not_found += windows_per_query - len(found)
                     for trip in found:
                         if q.id not in stored:

@@ -70,6 +70,11 @@ class RelightConfig:
     work_res_m: float = 0.5  # DTM-derived fields are computed on this grid (>= the map's), metres
     keep_exposure: bool = True  # scale the output to the input's mean brightness
 
+    @property
+    def reach_m(self) -> float:
+        """How far in from outside an area the relight's filters reach, metres: relight that much more."""
+        return max(HF_REACH * self.split_sigma_m, 3.0 * self.dtm_sigma_m, 3.0 * self.fill_sigma_m)
+
     def validate(self) -> None:
         if self.model not in MODELS:
             raise UserError(f"unknown shading model {self.model!r}; choose one of {', '.join(MODELS)}")

@@ -34,6 +34,9 @@ def register(app: typer.Typer) -> None:
                                              "Kubernetes indexed Job)."),
         val_fraction: float = typer.Option(0.02, help="Fraction in [0, 1) of queries (by id) held out for validation."),
         per_file: int = typer.Option(256, help="Triplets per NPZ part file (count)."),
+        relight: bool = typer.Option(False, "--relight", help="Make I_B the map window relit from the map's sun "
+                                     "to the query's with the map's product DTM (what `localize --relight` "
+                                     "feeds the matcher), not the map as rendered."),
     ):
         """Make training triplets from rendered maps and queries, or draw one with --inspect."""
         from geoloftr.triplets import inspect_triplet, make_triplets  # torch loads only when used
@@ -51,7 +54,7 @@ def register(app: typer.Typer) -> None:
         alt = parse_floats(altitude_range, 2, "--altitude-range")
         info = make_triplets(renders, out_path, size=(width, height), windows_per_query=windows_per_query,
                              min_overlap=min_overlap, sun_offsets=sun_offsets, altitude_range=alt, seed=seed,
-                             shard=shard, val_fraction=val_fraction, per_file=per_file)
+                             shard=shard, val_fraction=val_fraction, per_file=per_file, relight=relight)
         out.print(f"wrote {info['written']} triplets in {info['parts']} parts to {info['out']} (shard "
                   f"{info['shard']}, {info['pairs']} query-map pairs); the folder now holds "
                   f"{info['total_triplets']} triplets", highlight=False)
