@@ -273,3 +273,23 @@ def test_bad_render_speed_input(tmp_path, args, message):
     r = runner.invoke(app, ["bench", "render", *args, "--out", str(tmp_path)])
     assert r.exit_code == 2 and message in r.output and "Traceback" not in r.output
     assert not any(tmp_path.iterdir())
+
+
+def test_command_of_a_default_run_names_no_overrides():
+    """A run at the protocol's own settings reproduces with the plain command (no 'library overrides')."""
+    from mbl.bench.experiments import PROTOCOLS
+    from mbl.bench.report import command_of
+
+    config = {"protocol": json.loads(json.dumps(PROTOCOLS["small"].to_dict())), "matchers": ["sift"]}
+    assert command_of(config, Path("results"), "sun-el") == ("mars-mbl bench accuracy --experiment sun-el --protocol "
+                                                             "small --queries 4 --matchers sift --out results")
+    config["protocol"]["altitude_m"] = [20.0, 30.0]
+    assert command_of(config, Path("results"), "sun-el").endswith("(plus library overrides of altitude_m)")
+
+
+def test_default_matchers_carry_the_relit_baselines():
+    from mbl.bench.accuracy import default_matchers
+
+    names = default_matchers({})
+    assert {"sift", "disk-lg", "geoloftr"} <= set(names)  # the shipped weights make geoloftr available
+    assert [n for n in names if n.endswith("+relight")] == ["sift+relight", "disk-lg+relight", "geoloftr+relight"]

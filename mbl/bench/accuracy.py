@@ -306,12 +306,19 @@ def make_row(exp_name: str, cond: Condition, i: int, query_meta: dict, map_name:
 
 # ------------------------------------------------------------------------------------------- matchers
 
+# The relit baselines the default run carries beside the plain matchers (issue 7): one per kind of
+# matcher (hand-made, learned keypoints, ours), not all five, to keep the default under an hour.
+DEFAULT_RELIT = ("sift", "disk-lg", "geoloftr")
+
+
 def default_matchers(weights: dict[str, str]) -> list[str]:
-    """Every registered matcher that can run here: loftr/geoloftr only with weights (given or shipped)."""
+    """Every registered matcher that can run here (loftr/geoloftr only with weights, given or shipped),
+    then the relit variants of DEFAULT_RELIT among them."""
     from mbl.matchers import MATCHERS
     from mbl.matchers.loftr import shipped_checkpoint
 
-    return [m for m in MATCHERS if m not in ("loftr", "geoloftr") or m in weights or shipped_checkpoint(m)]
+    plain = [m for m in MATCHERS if m not in ("loftr", "geoloftr") or m in weights or shipped_checkpoint(m)]
+    return plain + [m + RELIGHT_SUFFIX for m in DEFAULT_RELIT if m in plain]
 
 
 def split_variant(name: str) -> tuple[str, bool]:

@@ -204,7 +204,7 @@ class Protocol:
 # over the Martian day), each with a whole 1 km^2 search area (30 windows) inside a 2048 m site: for a
 # GPU or many cores.
 PROTOCOLS = {
-    "small": Protocol("small", queries=6, site_size_m=576.0),
+    "small": Protocol("small", queries=4, site_size_m=576.0),
     "paper": Protocol("paper", queries=500, site_size_m=2048.0, pose_margin_m=500.0),
 }
 

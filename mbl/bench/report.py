@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import math
 from pathlib import Path
 
@@ -46,7 +47,7 @@ def write_errors_csv(path: Path, rows: list[dict], fields: tuple[str, ...]) -> N
 def command_of(config: dict, out: Path, experiment: str) -> str:
     """The command line that reproduces a results folder (the protocol's overrides, if any, noted)."""
     p = config["protocol"]
-    named = PROTOCOLS[p["name"]].to_dict()
+    named = json.loads(json.dumps(PROTOCOLS[p["name"]].to_dict()))  # as stored: tuples become lists
     overrides = sorted(k for k in p if k != "queries" and p[k] != named[k])
     cmd = (f"mars-mbl bench accuracy --experiment {experiment} --protocol {p['name']} "
            f"--queries {p['queries']} --matchers {','.join(config['matchers'])} --out {out}")
