@@ -37,11 +37,11 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from torch.utils.data import DataLoader, DistributedSampler, Subset, default_collate
 
 from martian_cli.errors import UserError
 from martian_cli.fileio import atomic_path, write_json
+from martian_cli.progress import progress_bar
 
 from .augment import augment, seed_for
 from .checkpoints import load_weights, read_checkpoint, save_checkpoint, state_dict_from_file
@@ -422,8 +422,7 @@ def _run(cfg: TrainConfig, ckpt: dict | None, out: Path, d: _Dist, train_set, va
     epoch = step // per_epoch
     batches = None
     times = []
-    progress = Progress(TextColumn("train"), BarColumn(), MofNCompleteColumn(), TextColumn("loss {task.fields[loss]}"),
-                        TimeRemainingColumn(), console=console, disable=not (cfg.progress and d.main))
+    progress = progress_bar(cfg.progress and d.main, "loss", transient=False)
     with progress:
         task = progress.add_task("train", total=cfg.steps, completed=step, loss="-")
         while step < end:

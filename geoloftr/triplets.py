@@ -49,6 +49,7 @@ from martian_cli.errors import UserError
 from martian_cli.fileio import Manifest, atomic_path, parse_shard, read_json
 from martian_cli.frames import Grid, PinholeCamera
 from martian_cli.geotiff import read_geotiff, read_grid
+from martian_cli.progress import progress_bar
 from martian_cli.relight import RelightConfig
 from martian_cli.relight import relight as relight_image
 
@@ -428,7 +429,7 @@ def make_triplets(renders: str | Path, out: str | Path, *, size: tuple[int, int]
     mine = [p for p in range(n_parts) if p % n_shard == k_shard and f"part-{p:06d}" not in done]
     manifest = Manifest(out, f"{k_shard}/{n_shard}", meta)
     written = not_found = 0
-    with _progress(progress) as bar:
+    with progress_bar(progress, transient=False) as bar:
         task = bar.add_task("pairs", total=sum(len(pairs[p * per_part:(p + 1) * per_part]) for p in mine))
         cache: dict[str, PreparedQuery] = {}
         for p in mine:
@@ -484,14 +485,6 @@ def _check_resume(out: Path, meta: dict) -> set[str]:
     if old.get("meta") != meta:
         raise UserError(f"{out}: holds triplets made with other settings; use a new --out or the same options")
     return set(old.get("items", {}))
-
-
-def _progress(enabled: bool):
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                    console=Console(stderr=True), disable=not enabled)
 
 
 # ------------------------------------------------------------------------------------- reading

@@ -16,13 +16,13 @@ from .blender import RenderSettings
 from .errors import UserError
 from .fileio import Manifest, parse_shard
 from .frames import MARTIAN_CAMERA, PinholeCamera, camera_from_dict, paper_to_compass_az
+from .progress import progress_bar
 from .render import (
     AZ_CONVENTIONS,
     Pose,
     SiteRenderer,
     Sun,
     check_elevation,
-    progress_bar,
     write_map,
     write_observation,
 )

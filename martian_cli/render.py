@@ -33,6 +33,7 @@ from .frames import (
     rotation_from_ypr,
 )
 from .geotiff import Raster, read_grid, write_geotiff
+from .progress import progress_bar
 from .site import Site, load_site, resample_to, sample_bilinear
 from .sun import MEAN_IRRADIANCE_W_M2
 
@@ -512,15 +513,6 @@ def write_observation(out: str | os.PathLike, obs_id: str, renderer: SiteRendere
         "exposure": exposure,
     })
     return paths
-
-
-def progress_bar(show: bool = True):
-    from rich.console import Console
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-    return Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
-                    TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
-                    console=Console(stderr=True), transient=True, disable=not show)
 
 
 # ------------------------------------------------------------------------------------ one-shot render

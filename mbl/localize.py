@@ -30,6 +30,7 @@ from martian_cli.errors import UserError
 from martian_cli.fileio import atomic_path, read_json, write_json
 from martian_cli.frames import Grid, PinholeCamera, camera_from_dict
 from martian_cli.geotiff import Raster, read_geotiff, read_grid
+from martian_cli.progress import progress_bar
 from martian_cli.relight import RelightConfig, check_sun, map_sun_from_metadata
 from martian_cli.relight import relight as relight_image
 
@@ -389,7 +390,8 @@ def _match_windows(m: Matcher, read_map, grid: Grid, windows: list[Window], elev
     counts = _counts(len(windows))
     found: list[_WindowMatches] = []
     times["map_windows"] = times["match"] = 0.0
-    with _progress(progress, len(windows), f"matching {m.name}") as advance:
+    with progress_bar(progress) as bar:
+        task = bar.add_task(f"matching {m.name}", total=len(windows))
         for k in range(0, len(windows), cfg.batch_size):
             t = time.perf_counter()
             batch = []
@@ -420,7 +422,7 @@ def _match_windows(m: Matcher, read_map, grid: Grid, windows: list[Window], elev
                 if wm is not None:
                     found.append(wm)
             times["match"] += time.perf_counter() - t
-            advance(min(cfg.batch_size, len(windows) - k))
+            bar.advance(task, min(cfg.batch_size, len(windows) - k))
     counts["matched"] = len(found)
     return found, counts
 
@@ -512,29 +514,6 @@ def _window_matches(matches: Matches, b: dict, A_inv: np.ndarray, cam: PinholeCa
         return None
     kept = Matches(matches.kpts_query[ok], matches.kpts_window[ok], matches.conf[ok])
     return _WindowMatches(b["window"], kept, pts[ok], uv[ok], b["image"], (sx, sy))
-
-
-class _progress:
-    """A rich progress bar on stderr when `show`, else nothing."""
-
-    def __init__(self, show: bool, total: int, label: str):
-        self.show, self.total, self.label = show, total, label
-
-    def __enter__(self):
-        if not self.show:
-            return lambda n: None
-        from rich.console import Console
-        from rich.progress import Progress
-
-        self._bar = Progress(console=Console(stderr=True), transient=True)
-        self._bar.start()
-        task = self._bar.add_task(self.label, total=self.total)
-        return lambda n: self._bar.advance(task, n)
-
-    def __exit__(self, *exc):
-        if self.show:
-            self._bar.stop()
-        return False
 
 
 def _footprint(cam: PinholeCamera, R: np.ndarray, C: np.ndarray, ground_z: float, grid: Grid,

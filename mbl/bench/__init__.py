@@ -8,13 +8,3 @@ and plots.
 """
 
 from __future__ import annotations
-
-
-def progress_bar(show: bool = True):
-    """A rich progress bar on stderr (disabled when not `show`)."""
-    from rich.console import Console
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-    return Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                    TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
-                    console=Console(stderr=True), transient=True, disable=not show)

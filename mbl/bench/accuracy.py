@@ -150,9 +150,8 @@ class BenchRenders:
     def ensure(self, maps: list[SunSpec], queries: list[tuple[SunSpec, int]], label: str,
                show_progress: bool = True) -> int:
         """Render whichever of these maps and queries are not complete yet; returns how many were made."""
+        from martian_cli.progress import progress_bar
         from martian_cli.render import Sun, write_map, write_observation
-
-        from . import progress_bar
 
         manifest = Manifest(self.folder, label, meta={"render": self.spec})
         done = set(manifest.merge()["items"]) if (self.folder / "manifest.d").exists() else set()
@@ -465,9 +464,8 @@ class RelitStore(FeatureCache):
 def _localize_units(exp: Experiment, units, variants: list[Variant], renders: BenchRenders, lcfg, done: set,
                     writer: RowWriter, show_progress: bool) -> int:
     """Localize each unit with each variant (variant, then map, then query: window features stay hot)."""
+    from martian_cli.progress import progress_bar
     from mbl.localize import localize
-
-    from . import progress_bar
 
     relit = FeatureCache(renders.folder / "cache", RELIT_MEMORY_BYTES)
     todo = [(v, c, i) for v in variants for c, i in units if (c.key, i, v.name) not in done]

@@ -45,10 +45,9 @@ def run_render_speed(out: str | os.PathLike = "results/render", *, site: str | o
     from martian_cli.blender import RenderSettings
     from martian_cli.fileio import write_json
     from martian_cli.frames import PinholeCamera
+    from martian_cli.progress import progress_bar
     from martian_cli.render import SiteRenderer, make_sun
     from martian_cli.site import load_site
-
-    from . import progress_bar
 
     if frames < 1:
         raise UserError(f"--frames {frames}: need at least 1 timed observation")

@@ -237,7 +237,7 @@ def run_speed(out: str | os.PathLike = "results/speed", cfg: SpeedConfig | None 
     """Measure both models for each config; writes speed.json and speed.md into `out`."""
     import torch
 
-    from . import progress_bar
+    from martian_cli.progress import progress_bar
 
     cfg = cfg or SpeedConfig()
     cfg.check()
