@@ -168,9 +168,14 @@ def _datasets(cfg: TrainConfig) -> tuple[TripletDataset, list[int], list[int]]:
         raise UserError(f"{cfg.triplets}: {how} leaves no validation triplets; pass a larger --val-fraction")
     if not train_idx:
         raise UserError(f"{cfg.triplets}: {how} leaves no training triplets; pass a smaller --val-fraction")
-    if len(val_idx) > cfg.val_max:
-        val_idx = [val_idx[k] for k in np.linspace(0, len(val_idx) - 1, cfg.val_max).round().astype(int)]
-    return ds, train_idx, val_idx
+    return ds, train_idx, spread(val_idx, cfg.val_max)
+
+
+def spread(indices: list[int], most: int) -> list[int]:
+    """At most `most` of `indices`, evenly spread (the validation triplets a run scores)."""
+    if len(indices) <= most:
+        return indices
+    return [indices[k] for k in np.linspace(0, len(indices) - 1, most).round().astype(int)]
 
 
 class _Collate:

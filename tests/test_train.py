@@ -8,6 +8,7 @@ turns it into a triplets folder exactly as for MARTIAN renders.
 from __future__ import annotations
 
 import csv
+import json
 import os
 import subprocess
 import sys
@@ -278,3 +279,25 @@ def test_torchrun_two_cpu_processes(triplets, tmp_path):
     state = read_checkpoint(run / "last.pt")["extra"]["train"]
     assert state["step"] == 2 and len(state["rng"]) == 2
     assert list(losses_of(run)) == [1, 2]
+
+
+def test_bench_val_scores_a_checkpoint_as_training_validated_it(triplets, tmp_path):
+    """`bench val` on a run's last checkpoint gives the precision the run logged at that step."""
+    train(tiny_run(triplets, tmp_path / "run", steps=4, val_every=4, ckpt_every=4))
+    with open(tmp_path / "run/metrics.csv", newline="") as f:
+        logged = [r for r in csv.DictReader(f) if r["val_precision_3px"]][-1]
+    res = CliRunner().invoke(app, ["bench", "val", "--weights", f"run={tmp_path / 'run/last.pt'}", "--triplets",
+                                   f"plain={triplets}", "--out", str(tmp_path / "val")])
+    assert res.exit_code == 0, res.output
+    row = json.loads((tmp_path / "val/val.json").read_text())["rows"][0]
+    assert (row["checkpoint"], row["triplets"], row["relit_windows"]) == ("run", "plain", False)
+    for key in ("val_precision_1px", "val_precision_3px", "val_matches_per_pair"):
+        assert row[key] == pytest.approx(float(logged[key]), rel=1e-4, abs=1e-6), key
+    assert "| run | plain | no |" in (tmp_path / "val/val.md").read_text()
+
+
+def test_bench_val_bad_input(triplets, tmp_path):
+    res = CliRunner().invoke(app, ["bench", "val", "--weights", "no-equals-sign", "--triplets", f"t={triplets}",
+                                   "--out", str(tmp_path / "val")])
+    assert res.exit_code == 2 and "expected NAME=CHECKPOINT" in res.output
+    assert not (tmp_path / "val").exists()

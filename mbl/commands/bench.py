@@ -17,12 +17,13 @@ def _csv(text: str | None) -> list[str] | None:
     return None if text is None else [v.strip() for v in text.split(",") if v.strip()]
 
 
-def _weights(items: list[str]) -> dict[str, str]:
+def _pairs(items: list[str], option: str = "--weights", form: str = "MATCHER=CHECKPOINT",
+           example: str = "geoloftr=ckpt.pt") -> dict[str, str]:
     pairs = {}
     for item in items:
         name, sep, path = item.partition("=")
         if not sep or not name or not path:
-            raise UserError(f"--weights {item!r}: expected MATCHER=CHECKPOINT, e.g. geoloftr=ckpt.pt")
+            raise UserError(f"{option} {item!r}: expected {form}, e.g. {example}")
         pairs[name.strip()] = path.strip()
     return pairs
 
@@ -32,7 +33,8 @@ def register(app: typer.Typer) -> None:
     from mbl.matchers import MATCHERS
 
     bench = typer.Typer(help="Benchmarks: the paper's accuracy experiments (`accuracy`), matcher runtime "
-                        "(`speed`), render speed (`render`), merging shards (`merge`).", no_args_is_help=True)
+                        "(`speed`), checkpoints on held-out triplets (`val`), render speed (`render`), merging "
+                        "shards (`merge`).", no_args_is_help=True)
     app.add_typer(bench, name="bench")
 
     @bench.command("accuracy")
@@ -66,7 +68,7 @@ def register(app: typer.Typer) -> None:
         """Run (or resume) one experiment: render what it needs, localize every query with every matcher."""
         from mbl.bench.accuracy import run_accuracy
 
-        res = run_accuracy(experiment, out_dir, matchers=_csv(matchers), weights=_weights(weights), queries=queries,
+        res = run_accuracy(experiment, out_dir, matchers=_csv(matchers), weights=_pairs(weights), queries=queries,
                            protocol=protocol, conditions=_csv(conditions), shard=shard, render_only=render_only,
                            threads=threads)
         if render_only:
@@ -106,10 +108,34 @@ def register(app: typer.Typer) -> None:
 
         cfg = SpeedConfig(configs=tuple(_csv(configs) or ()), size=parse_size(size, "--size", 8), repeats=repeats,
                           warmup=warmup, grid_repeats=grid_repeats, naive_grid=naive_grid, device=device,
-                          search_size_m=search_size, weights=_weights(weights))
+                          search_size_m=search_size, weights=_pairs(weights))
         run_speed(out_dir, cfg, threads=threads)
         out.print((out_dir / "speed.md").read_text(), highlight=False, markup=False)
         console.print(f"wrote {out_dir / 'speed.json'} and {out_dir / 'speed.md'}", highlight=False)
+
+    @bench.command("val")
+    @user_errors
+    def val_cmd(
+        weights: List[str] = typer.Option(..., "--weights", help="NAME=CHECKPOINT, repeated: our checkpoints "
+                                          "(loftr or geoloftr) to score."),
+        triplets: List[str] = typer.Option(..., "--triplets", help="NAME=FOLDER, repeated: triplet folders from "
+                                           "`make-triplets` (their held-out split is scored)."),
+        val_max: int = typer.Option(200, "--val-max", help="Held-out triplets per folder at most (a count), "
+                                    "spread as `train` picks them."),
+        threads: Optional[int] = typer.Option(None, "--threads", help="PyTorch CPU threads (a count)."),
+        out_dir: Path = typer.Option(Path("results/val"), "--out", help="Folder for val.json and val.md."),
+    ):
+        """Score checkpoints on the held-out triplets of triplet folders: match precision at 1 and 3 px, as
+        `train` validates."""
+        from mbl.bench.val import run_val
+
+        if val_max < 1:
+            raise UserError(f"--val-max {val_max}: need at least 1")
+        run_val(_pairs(weights, "--weights", "NAME=CHECKPOINT", "relit=runs/geo/best.pt"),
+                _pairs(triplets, "--triplets", "NAME=FOLDER", "plain=triplets/"), out_dir, val_max=val_max,
+                threads=threads)
+        out.print((out_dir / "val.md").read_text(), highlight=False, markup=False)
+        console.print(f"wrote {out_dir / 'val.json'} and {out_dir / 'val.md'}", highlight=False)
 
     @bench.command("render")
     @user_errors
