@@ -91,6 +91,9 @@ def test_tiny_run_writes_errors_summary_and_plots(results):
     summary = (folder / "summary.md").read_text()
     assert "| el40 |" in summary and "paper @1 m" in summary and "counterclockwise from east" in summary
     assert "mars-mbl bench accuracy --experiment sun-el" in summary
+    # the glance table counts the same rows: el40's two queries all within 1 m
+    glance = next(line for line in summary.splitlines() if line.startswith("| el40 | EL 40"))
+    assert "| 2/2 (" in glance
     for name in ("cdf.png", "at1m_vs_el.png"):
         img = cv2.imread(str(folder / name))
         assert img is not None and img.shape[0] > 200 and img.shape[1] > 300

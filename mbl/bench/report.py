@@ -107,6 +107,22 @@ def _plots(folder: Path, rows, exp: Experiment, matchers, bins) -> list[str]:
     return made
 
 
+def _at_a_glance(rows, exp: Experiment, matchers) -> list[str]:
+    """One line per condition, one column per matcher: localized within 1 m of n (median error)."""
+    lines = ["## @1 m at a glance", "", "Within 1 m of n queries (median error of those localized, m).", "",
+             "| condition | map sun | " + " | ".join(display_name(m) for m in matchers) + " |",
+             "| --- | --- | " + " | ".join("---" for _ in matchers) + " |"]
+    for c in exp.conditions:
+        cells = []
+        for m in matchers:
+            sel = [x for x in rows if x["condition"] == c.key and x["matcher"] == m]
+            ok = [x["error_m"] for x in sel if x["status"] == "ok"]
+            cells.append("" if not sel else f"{round(accuracy_at(sel, 1.0) * len(sel))}/{len(sel)}"
+                         + (f" ({np.median(ok):.2f})" if ok else ""))
+        lines.append(f"| {c.key} | {c.map_sun.label()} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
 def _summary(folder: Path, rows, exp: Experiment, configs, matchers, bins, plots, expected) -> str:
     cfg = configs[0]
     p = cfg["protocol"]
@@ -131,6 +147,7 @@ def _summary(folder: Path, rows, exp: Experiment, configs, matchers, bins, plots
            "(`localize --relight`, docs/relight.md); the paper has no such baseline."]
           if any("+" in m for m in matchers) else []),
         "",
+        *_at_a_glance(rows, exp, matchers),
         "## Accuracy per condition",
         "",
         "| condition | query sun | map sun | matcher | n | @1 m | @5 m | median error [m] | failed | paper @1 m |",
