@@ -109,9 +109,12 @@ def _plots(folder: Path, rows, exp: Experiment, matchers, bins) -> list[str]:
 
 def _at_a_glance(rows, exp: Experiment, matchers) -> list[str]:
     """One line per condition, one column per matcher: localized within 1 m of n (median error)."""
+    # the sun columns that vary between conditions (martian-day: the query's; sun-el, sun-az: the map's)
+    suns = [(name, attr) for name, attr in (("query sun", "query_sun"), ("map sun", "map_sun"))
+            if len({getattr(c, attr) for c in exp.conditions}) > 1]
     lines = ["## @1 m at a glance", "", "Within 1 m of n queries (median error of those localized, m).", "",
-             "| condition | map sun | " + " | ".join(display_name(m) for m in matchers) + " |",
-             "| --- | --- | " + " | ".join("---" for _ in matchers) + " |"]
+             "| condition | " + "".join(f"{name} | " for name, _ in suns) + " | ".join(map(display_name, matchers)) + " |",
+             "| --- | " + "--- | " * len(suns) + " | ".join("---" for _ in matchers) + " |"]
     for c in exp.conditions:
         cells = []
         for m in matchers:
@@ -119,7 +122,8 @@ def _at_a_glance(rows, exp: Experiment, matchers) -> list[str]:
             ok = [x["error_m"] for x in sel if x["status"] == "ok"]
             cells.append("" if not sel else f"{round(accuracy_at(sel, 1.0) * len(sel))}/{len(sel)}"
                          + (f" ({np.median(ok):.2f})" if ok else ""))
-        lines.append(f"| {c.key} | {c.map_sun.label()} | " + " | ".join(cells) + " |")
+        lines.append(f"| {c.key} | " + "".join(f"{getattr(c, attr).label()} | " for _, attr in suns)
+                     + " | ".join(cells) + " |")
     return lines + [""]
 
 
