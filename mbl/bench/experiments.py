@@ -198,7 +198,7 @@ class Protocol:
         return d
 
 
-# small: one experiment with every matcher in under an hour on 2 CPU cores. The site is 576 m so that
+# small: one experiment with the 8 default matchers in 40-50 min on 2 CPU cores (docs/results.md). The site is 576 m so that
 # the paper's top altitude (200 m: a 500 x 375 m footprint, more over lower ground) still fits; the
 # search area is the whole 2304^2 px map, 12 windows. paper: the paper's 500 queries per condition (3000
 # over the Martian day), each with a whole 1 km^2 search area (30 windows) inside a 2048 m site: for a

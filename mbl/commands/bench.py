@@ -51,8 +51,8 @@ def register(app: typer.Typer) -> None:
                                           "checkpoint."),
         queries: Optional[int] = typer.Option(None, "--queries", help="Queries per condition (a count); default: "
                                               + ", ".join(f"{k} {p.queries}" for k, p in PROTOCOLS.items()) + "."),
-        protocol: str = typer.Option("small", "--protocol", help="small: 576 m site, 4 queries, under an hour per "
-                                     "experiment on 2 CPU cores; paper: 2048 m site, the paper's 500 queries per "
+        protocol: str = typer.Option("small", "--protocol", help="small: 576 m site, 4 queries, 40-50 min per "
+                                     "experiment with every default matcher on 2 CPU cores; paper: 2048 m site, the paper's 500 queries per "
                                      "condition, each with a whole 1 km^2 search area, for a bigger machine (shard it)."),
         conditions: Optional[str] = typer.Option(None, "--conditions", help="Comma-separated condition keys (e.g. "
                                                  "el2,el40 or az0,az180); default: all."),
