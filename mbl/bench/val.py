@@ -15,7 +15,7 @@ import torch
 from torch.utils.data import DataLoader, Subset
 
 from martian_cli.errors import UserError
-from martian_cli.fileio import atomic_path, read_json, write_json
+from martian_cli.fileio import atomic_path, write_json
 
 
 def run_val(checkpoints: dict[str, str], triplets: dict[str, str], out: str | os.PathLike, *,
@@ -38,7 +38,7 @@ def run_val(checkpoints: dict[str, str], triplets: dict[str, str], out: str | os
         idx = [i for i, e in enumerate(ds.entries) if e["split"] == "val"]
         if not idx:
             raise UserError(f"{folder}: no validation triplets; make it with --val-fraction > 0")
-        sets[name] = (Subset(ds, spread(idx, val_max)), read_json(Path(folder) / "manifest.json")["meta"])
+        sets[name] = (Subset(ds, spread(idx, val_max)), ds.meta)
     rows = []
     with torch.no_grad():
         for mname, model in models.items():
