@@ -66,8 +66,8 @@ class LocalizeConfig:
     min_query_px: int = 64  # smallest query side accepted
     query_max_shadow: float = 0.95  # a query darker than this is "all shadow"
     query_min_std: float = 2.0  # a query flatter than this (8-bit levels) is "featureless"
-    relight_margin_m: float = 16.0  # relight this much map around the windows: cast shadows and the
-    # relight's filters reach in from outside the area (16 m: its spectral filter's reach at the defaults)
+    relight_margin_m: float = RelightConfig().reach_m  # relight this much map around the windows: cast
+    # shadows and the relight's filters reach in from outside the area (16 m at the defaults)
     relight_config: RelightConfig = field(default_factory=RelightConfig)
 
 
