@@ -135,7 +135,7 @@ def load_model(path: str | os.PathLike, kind: str | None = None) -> LoFTR:
     ckpt = read_checkpoint(path)
     if kind is not None and ckpt["model"] != kind:
         raise UserError(f"{path} holds a {ckpt['model']} model, not {kind}")
-    model = build_model(ckpt["model"], ModelConfig.from_dict(ckpt["config"]))
+    model = build_model(ckpt["model"], ModelConfig.from_dict(ckpt["config"]), pretrained=False)
     load_weights(model, ckpt["state_dict"], allow_loftr_init=False)
     return model.eval()
 

@@ -30,12 +30,19 @@ from dataclasses import dataclass
 
 from martian_cli.errors import UserError
 
+BACKBONES = ("resnet", "aliked")
+
 
 @dataclass(frozen=True)
 class ModelConfig:
     """Sizes and matching settings of one LoFTR / Geo-LoFTR variant (both models share it)."""
 
     name: str
+    # The image branch: "resnet" (LoFTR's ResNet-FPN below) or "aliked" (pretrained ALIKED-n16 blocks,
+    # geoloftr.backbone), with its blocks "frozen" or trained ("all"). Geo-LoFTR's depth branch is
+    # always a ResNet-FPN of the sizes below.
+    backbone: str = "resnet"
+    backbone_train: str = "frozen"
     # ResNet-FPN backbone (1/8 coarse, 1/2 fine); the depth branch of Geo-LoFTR is a second copy.
     initial_dim: int = 128
     block_dims: tuple[int, int, int] = (128, 196, 256)
@@ -59,6 +66,10 @@ class ModelConfig:
     pos_enc_bug_fix: bool = False
 
     def __post_init__(self):
+        if self.backbone not in BACKBONES:
+            raise UserError(f"config {self.name!r}: unknown backbone {self.backbone!r}; choose one of {', '.join(BACKBONES)}")
+        if self.backbone_train not in ("frozen", "all"):
+            raise UserError(f"config {self.name!r}: backbone_train {self.backbone_train!r} must be frozen or all")
         if self.block_dims[2] != self.coarse_d or self.block_dims[0] != self.fine_d:
             raise UserError(
                 f"config {self.name!r}: block_dims {tuple(self.block_dims)} must end with coarse_d {self.coarse_d} "
@@ -112,6 +123,19 @@ CONFIGS: dict[str, ModelConfig] = {
     # About 5x fewer parameters and FLOPs than `full`; trainable from scratch on a CPU in hours.
     "compact": ModelConfig(
         name="compact",
+        initial_dim=64,
+        block_dims=(64, 96, 128),
+        coarse_d=128,
+        coarse_nhead=4,
+        coarse_layers=2,
+        fine_d=64,
+        fine_nhead=4,
+        pos_enc_bug_fix=True,
+    ),
+    # `compact` with the pretrained ALIKED-n16 image branch (frozen): what 2 CPU cores can train (issue 12).
+    "aliked": ModelConfig(
+        name="aliked",
+        backbone="aliked",
         initial_dim=64,
         block_dims=(64, 96, 128),
         coarse_d=128,

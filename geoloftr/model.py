@@ -1,7 +1,7 @@
 """LoFTR and Geo-LoFTR, split into a map side, a query side and a joint matching stage.
 
 Both take grayscale images in 0..1 as [B, 1, H, W] with H and W multiples of 8. Geo-LoFTR also takes
-the map window's depth normalised by its own maximum (`normalize_depth`), encoded by a second
+the map window's depth normalised by its own maximum (`geoloftr.preprocess`), encoded by a second
 ResNet-FPN (`backbone_depth`) and merged into the map features at the coarse (1/8) and fine (1/2)
 levels by `GeoMerger`: two cross-attention layers (map attends to depth, depth attends to map),
 concatenated, then a feed-forward net and LayerNorm. The rest is LoFTR: coarse transformer,
@@ -40,22 +40,11 @@ from torch import Tensor, nn
 
 from martian_cli.errors import UserError
 
+from .backbone import image_backbone
 from .config import ModelConfig
 
 STRIDE_C = 8  # pixels per coarse cell
 STRIDE_F = 2  # pixels per fine cell
-
-
-def normalize_depth(depth: Tensor) -> Tensor:
-    """Depth [B, 1, H, W] in metres -> divided by each window's largest finite value; NaN/inf -> 0.
-
-    The paper normalises each depth crop by its highest value so the model learns relative shape,
-    not absolute range. Invalid depth becomes 0, the value no valid pixel takes.
-    """
-    finite = torch.isfinite(depth)
-    clean = torch.where(finite, depth, torch.zeros_like(depth))
-    peak = clean.abs().amax(dim=(1, 2, 3), keepdim=True).clamp_min(torch.finfo(depth.dtype).tiny)
-    return clean / peak
 
 
 def _check_image(image: Tensor, what: str) -> None:
@@ -115,11 +104,11 @@ class LoFTR(nn.Module):
 
     kind = "loftr"
 
-    def __init__(self, config: ModelConfig):
+    def __init__(self, config: ModelConfig, pretrained: bool = True):
         super().__init__()
         self.config = config
         kcfg = config.kornia_dict()
-        self.backbone = ResNetFPN_8_2(kcfg["resnetfpn"])
+        self.backbone = image_backbone(config, pretrained)
         self.pos_encoding = PositionEncodingSine(config.coarse_d, temp_bug_fix=config.pos_enc_bug_fix)
         self.loftr_coarse = LocalFeatureTransformer(kcfg["coarse"])
         self.coarse_matching = CoarseMatching(config)
@@ -228,8 +217,8 @@ class GeoLoFTR(LoFTR):
 
     kind = "geoloftr"
 
-    def __init__(self, config: ModelConfig):
-        super().__init__(config)
+    def __init__(self, config: ModelConfig, pretrained: bool = True):
+        super().__init__(config, pretrained)
         self.backbone_depth = ResNetFPN_8_2(config.kornia_dict()["resnetfpn"])
         self.geo_merger_coarse = GeoMerger(config.coarse_d, config.coarse_nhead)
         self.geo_merger_fine = GeoMerger(config.fine_d, config.fine_nhead)
@@ -259,11 +248,12 @@ class GeoLoFTR(LoFTR):
 MODELS: dict[str, type[LoFTR]] = {"loftr": LoFTR, "geoloftr": GeoLoFTR}
 
 
-def build_model(kind: str, config: ModelConfig) -> LoFTR:
-    """'loftr' or 'geoloftr' with `config`, randomly initialised."""
+def build_model(kind: str, config: ModelConfig, pretrained: bool = True) -> LoFTR:
+    """'loftr' or 'geoloftr' with `config`, randomly initialised but for a pretrained image backbone
+    (`pretrained=False` skips reading its file: a checkpoint is about to replace every weight)."""
     if kind not in MODELS:
         raise UserError(f"unknown model {kind!r}; choose one of {', '.join(MODELS)}")
-    return MODELS[kind](config)
+    return MODELS[kind](config, pretrained)
 
 
 def _at_least_float32(x: Tensor) -> Tensor:

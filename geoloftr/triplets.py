@@ -25,7 +25,7 @@ window is drawn from a generator seeded by (seed, query, map), so the output doe
 sharding or interruptions.
 
 Arrays of one triplet (H x W the triplet size): image0, image1 (uint8), depth1 (float16, I_C: the
-PRODUCT depth of the window over its maximum, NaN in DTM holes) and the ground-truth geometry of
+PRODUCT depth of the window over its maximum, 0 in DTM holes: `geoloftr.preprocess`) and the ground-truth geometry of
 `geoloftr.warp` (true query depth, K0, pose in the window's local frame, true window depth, res1;
 depths float32 in 1/1024 m steps), plus `origin1` (world x, y, z of the local frame's origin) to go
 back to world coordinates. About 1.1-1.3 MB per 640x480 triplet.
@@ -48,12 +48,13 @@ import torch
 from martian_cli.errors import UserError
 from martian_cli.fileio import Manifest, atomic_path, parse_shard, read_json
 from martian_cli.frames import Grid, PinholeCamera
-from martian_cli.geotiff import read_geotiff, read_grid
+from martian_cli.geotiff import read_dtype, read_geotiff, read_grid
 from martian_cli.progress import progress_bar
 from martian_cli.relight import RelightConfig
 from martian_cli.relight import relight as relight_image
 
 from . import warp
+from .preprocess import declared_bits, image_bits, normalize_depth, resize_image, sample_depth, to_uint8
 
 FORMAT = "geoloftr-triplets/1"
 MAX_INVALID_DEPTH = 0.10  # windows with more DTM holes are skipped (localization skips them too)
@@ -86,6 +87,7 @@ class MapRender:
     sun: tuple[float, float]
     z_top: float
     grid: Grid = field(repr=False)
+    bits: int = 8  # the map image's declared bit depth (preprocess.declared_bits)
 
 
 def _sun_of(meta: dict, path: Path) -> tuple[float, float]:
@@ -112,7 +114,9 @@ def scan_renders(folder: str | Path) -> tuple[list[QueryRender], list[MapRender]
         meta = read_json(js)
         if "z_top" not in meta:
             raise UserError(f"{js}: no z_top (height the map depth is measured from); re-render it")
-        maps.append(MapRender(name, *paths, _sun_of(meta, js), float(meta["z_top"]), read_grid(paths[0])))
+        grid = read_grid(paths[0])
+        maps.append(MapRender(name, *paths, _sun_of(meta, js), float(meta["z_top"]), grid,
+                              declared_bits(meta, read_dtype(paths[0]))))
     if not maps:
         raise UserError(f"{folder}: no maps (maps/<name>.json + .tif); render some with `mars-mbl render dataset`")
     queries = []
@@ -200,30 +204,10 @@ def scaled_camera(cam: PinholeCamera, width: int, height: int) -> PinholeCamera:
     return PinholeCamera(width, height, cam.fx * sx, cam.fy * sy, (cam.cx + 0.5) * sx - 0.5, (cam.cy + 0.5) * sy - 0.5)
 
 
-def resample_centres(data: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Bilinear point samples of `data` at the pixel centres of a width x height resize of it.
-
-    Depth is geometry, not radiance: it is sampled, not averaged. A neighbour without data makes the
-    sample NaN (as `martian_cli.site.sample_pixels`); cv2's bilinear resize is exactly this sampling.
-    """
-    data = np.asarray(data, dtype=np.float32)
-    if data.shape == (height, width):
-        return data.copy()
-    return cv2.resize(data, (width, height), interpolation=cv2.INTER_LINEAR)
-
-
 def quantize_depth(depth: np.ndarray) -> np.ndarray:
     """Depth (float32 m) in steps of 1/1024 m: 0.5 mm at most off, far below what the ground truth
     needs, and the zeroed low bits halve the compressed size."""
     return (np.round(depth.astype(np.float64) * 1024.0) / 1024.0).astype(np.float32)
-
-
-def resize_image(img: np.ndarray, width: int, height: int) -> np.ndarray:
-    h, w = img.shape
-    if (w, h) == (width, height):
-        return img
-    interp = cv2.INTER_AREA if width < w else cv2.INTER_LINEAR
-    return cv2.resize(img, (width, height), interpolation=interp)
 
 
 def footprint_polygon(cam: PinholeCamera, R: np.ndarray, C: np.ndarray, depth: np.ndarray,
@@ -245,17 +229,6 @@ def footprint_polygon(cam: PinholeCamera, R: np.ndarray, C: np.ndarray, depth: n
     d = depth[rows, cols].astype(np.float64)  # the nearest pixel's depth, half a pixel inside
     d = np.where(np.isfinite(d), d, np.nanmedian(depth))
     return cam.backproject(R, C, uv, d)[:, :2]
-
-
-def to_uint8(img: np.ndarray) -> np.ndarray:
-    """Grayscale 8-bit: uint16 scaled by 1/257, floats taken as 0..1."""
-    if img.ndim == 3:
-        img = cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2GRAY)
-    if img.dtype == np.uint8:
-        return img
-    if img.dtype == np.uint16:
-        return np.round(img / 257.0).astype(np.uint8)
-    return np.round(np.clip(np.nan_to_num(img.astype(np.float64)), 0, 1) * 255).astype(np.uint8)
 
 
 # ------------------------------------------------------------------------------------ sampling
@@ -280,8 +253,8 @@ def prepare_query(q: QueryRender, width: int, height: int) -> PreparedQuery:
         raise UserError(f"{q.depth_path}: depth {depth.shape}, image {img.shape[:2]} and camera "
                         f"{q.camera.width}x{q.camera.height} disagree; re-render query {q.id}")
     cam = scaled_camera(q.camera, width, height)
-    depth_t = quantize_depth(resample_centres(depth, width, height))
-    return PreparedQuery(q, resize_image(to_uint8(img), width, height), depth_t, cam,
+    depth_t = quantize_depth(sample_depth(depth, width, height))
+    return PreparedQuery(q, resize_image(to_uint8(img, image_bits(img)), width, height), depth_t, cam,
                          footprint_polygon(cam, q.R_world_from_cam, q.center_world, depth_t))
 
 
@@ -329,8 +302,8 @@ def sample_windows(pq: PreparedQuery, m: MapRender, k: int, min_overlap: float,
             if ov < min_overlap:
                 continue
             window = (col0, row0, w_px, h_px)
-            product = resample_centres(read_geotiff(m.depth_path, window).data, width, height)
-            truth = quantize_depth(resample_centres(read_geotiff(m.truth_depth_path, window).data, width, height))
+            product = sample_depth(read_geotiff(m.depth_path, window).data, width, height)
+            truth = quantize_depth(sample_depth(read_geotiff(m.truth_depth_path, window).data, width, height))
             if np.isnan(product).mean() > MAX_INVALID_DEPTH or np.isnan(truth).mean() > MAX_INVALID_DEPTH:
                 continue
             out.append(_triplet_arrays(pq, m, window, product, truth, relit) | {"overlap": ov})
@@ -360,14 +333,13 @@ def _triplet_arrays(pq: PreparedQuery, m: MapRender, window, product: np.ndarray
     width, height = pq.camera.width, pq.camera.height
     col0, row0, w_px, h_px = window
     grid = m.grid
-    image1 = resize_image(to_uint8(window_image(m, window, pq.render.sun if relit else None)), width, height)
+    image1 = resize_image(to_uint8(window_image(m, window, pq.render.sun if relit else None), m.bits), width, height)
     origin = np.array([grid.x0 + col0 * grid.res, grid.y0 - row0 * grid.res, m.z_top])
-    peak = np.nanmax(product)
     return {
         "window": window,
         "image0": pq.image,
         "image1": image1,
-        "depth1": (product / peak if peak > 0 else product).astype(np.float16),
+        "depth1": normalize_depth(product).astype(np.float16),
         "depth0": pq.depth,
         "K0": pq.camera.K,
         "R_world_from_cam0": pq.render.R_world_from_cam,

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import tomllib
+import zlib
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -17,6 +18,7 @@ from .errors import UserError
 from .fileio import Manifest, parse_shard
 from .frames import MARTIAN_CAMERA, PinholeCamera, camera_from_dict, paper_to_compass_az
 from .progress import progress_bar
+from .realism import Realism, realism_from_dict
 from .render import (
     AZ_CONVENTIONS,
     Pose,
@@ -43,6 +45,7 @@ class DatasetConfig:
     roll_deg: tuple[float, float] = (0.0, 0.0)
     obs_sun_el_deg: tuple[float, float] = (40.0, 40.0)
     obs_sun_az_deg: tuple[float, float] = (180.0, 180.0)
+    obs_sun_el_power: float = 1.0  # el = lo + (hi - lo) * u^power: 1 uniform, > 1 weighted towards low suns
     camera: PinholeCamera = MARTIAN_CAMERA
     map_sun_el_deg: tuple[float, ...] = (30.0, 60.0, 90.0)
     map_sun_az_deg: tuple[float, ...] = (0.0, 90.0, 180.0, 270.0)
@@ -52,9 +55,13 @@ class DatasetConfig:
     az_convention: str = "compass"
     bits: int = 8
     render: RenderSettings = RenderSettings()
+    realism: Realism = Realism()
 
     def check(self) -> None:
         self.render.check()
+        self.realism.check()
+        if not (0.1 <= self.obs_sun_el_power <= 10.0):
+            raise UserError(f"observations sun_el_power {self.obs_sun_el_power}: need 0.1-10 (1 = uniform)")
         if self.observations < 0:
             raise UserError(f"observations {self.observations}: need 0 or more")
         if self.az_convention not in AZ_CONVENTIONS:
@@ -73,6 +80,7 @@ class DatasetConfig:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["camera"] = self.camera.to_dict()
+        d["realism"] = self.realism.to_dict()
         return d
 
 
@@ -80,11 +88,12 @@ _TOML_KEYS = {
     "": {"seed": "seed", "site": "site"},
     "observations": {"count": "observations", "altitude_m": "altitude_m", "yaw_deg": "yaw_deg",
                      "pitch_deg": "pitch_deg", "roll_deg": "roll_deg", "sun_el_deg": "obs_sun_el_deg",
-                     "sun_az_deg": "obs_sun_az_deg", "camera": "camera"},
+                     "sun_az_deg": "obs_sun_az_deg", "sun_el_power": "obs_sun_el_power", "camera": "camera"},
     "maps": {"sun_el_deg": "map_sun_el_deg", "sun_az_deg": "map_sun_az_deg", "res_m": "map_res_m",
              "region": "map_region", "tile_px": "tile_px"},
     "render": {"engine": "engine", "device": "device", "samples": "samples", "denoise": "denoise",
                "sky_fraction": "sky_fraction", "bits": "bits", "az_convention": "az_convention"},
+    "realism": {"camera": "camera", "map_aging": "map_aging"},
 }
 _RANGES = ("altitude_m", "yaw_deg", "pitch_deg", "roll_deg", "obs_sun_el_deg", "obs_sun_az_deg")
 _LISTS = ("map_sun_el_deg", "map_sun_az_deg")
@@ -105,7 +114,10 @@ def dataset_config(path: str | os.PathLike | None = None, **overrides) -> Datase
         for section, table in [("", {k: v for k, v in doc.items() if not isinstance(v, dict)})] + \
                 [(k, v) for k, v in doc.items() if isinstance(v, dict)]:
             if section not in _TOML_KEYS:
-                raise UserError(f"{p}: unknown section [{section}]; use [observations], [maps], [render]")
+                raise UserError(f"{p}: unknown section [{section}]; use [observations], [maps], [render], [realism]")
+            if section == "realism":
+                values["realism"] = realism_from_dict(table)
+                continue
             for key, value in table.items():
                 if key not in _TOML_KEYS[section]:
                     raise UserError(f"{p}: unknown key {key!r} in [{section or 'top level'}]; "
@@ -151,10 +163,16 @@ def map_suns(cfg: DatasetConfig) -> list[tuple[str, Sun]]:
 MAX_POSE_TRIES = 5000
 
 
+def _seed(seed: int, name: str) -> list[int]:
+    """The realism generator of one frame: the dataset seed and the frame's name (shards agree)."""
+    return [seed, zlib.crc32(name.encode())]
+
+
 def sample_observation(r: SiteRenderer, cfg: DatasetConfig, i: int) -> tuple[Pose, Sun]:
     """Observation i of the dataset: depends only on (seed, i), so shards agree without talking."""
     rng = np.random.default_rng([cfg.seed, i])
-    el = rng.uniform(*cfg.obs_sun_el_deg)
+    lo, hi = cfg.obs_sun_el_deg
+    el = lo + (hi - lo) * rng.random() ** cfg.obs_sun_el_power
     az = rng.uniform(*cfg.obs_sun_az_deg)
     sun = Sun(float(el), float(paper_to_compass_az(az) if cfg.az_convention == "martian" else az % 360.0))
     cam = cfg.camera
@@ -202,14 +220,19 @@ def render_dataset(out: str | os.PathLike, cfg: DatasetConfig, shard: str | None
         task = bar.add_task(f"shard {k}/{n}", total=sum(weight[kind] for _, kind, _ in todo) or 1)
         for key, kind, spec in todo:
             name = key.split("/", 1)[1]
+            real = cfg.realism
             if kind == "map":
                 result = r.render_map(spec, grid, cfg.tile_px)
-                paths = write_map(out, name, r, spec, result, cfg.bits)
+                image = real.map_aging and real.map_aging.image(
+                    result["radiance"], grid, r.bounds, cfg.bits, cfg.seed, np.random.default_rng(_seed(cfg.seed, name)))
+                paths = write_map(out, name, r, spec, result, cfg.bits, image or None)
                 entry = {"kind": "map", "sun": spec.to_dict()}
             else:
                 pose, sun = poses[spec]
                 result = r.render_observation(sun, cam, pose)
-                paths = write_observation(out, name, r, sun, cam, pose, result, cfg.bits)
+                image = real.camera and real.camera.image(
+                    result["radiance"], cfg.bits, np.random.default_rng(_seed(cfg.seed, name)))
+                paths = write_observation(out, name, r, sun, cam, pose, result, cfg.bits, image or None)
                 entry = {"kind": "observation", "sun": sun.to_dict(), "altitude_agl": pose.altitude_agl}
             manifest.add(key, {**entry, "files": [str(p.relative_to(out)) for p in paths]})
             bar.advance(task, weight[kind])

@@ -119,6 +119,16 @@ def read_grid(path: str | os.PathLike) -> Grid:
         raise UserError(f"{path}: not a readable TIFF ({exc})") from None
 
 
+def read_dtype(path: str | os.PathLike) -> np.dtype:
+    """The pixel type of a GeoTIFF without reading its pixels."""
+    path = check_file(path, "a GeoTIFF file")
+    try:
+        with tifffile.TiffFile(path) as tif:
+            return tif.pages[0].dtype
+    except tifffile.TiffFileError as exc:
+        raise UserError(f"{path}: not a readable TIFF ({exc})") from None
+
+
 def _grid_of(page, path) -> Grid:
     tags = page.tags
     if TAG_TRANSFORM in tags:

@@ -34,6 +34,7 @@ from .frames import (
 )
 from .geotiff import Raster, read_grid, write_geotiff
 from .progress import progress_bar
+from .realism import EXPOSURE_LEVEL, EXPOSURE_PERCENTILE, auto_gain
 from .site import Site, load_site, resample_to, sample_bilinear
 from .sun import MEAN_IRRADIANCE_W_M2
 
@@ -41,7 +42,6 @@ AZ_CONVENTIONS = ("compass", "martian")
 DEFAULT_MAX_VERTICES = 1_500_000  # terrain vertices per frame: about 2 GB peak RSS with Blender and Cycles
 MAX_UPSAMPLE = 4  # finest mesh: a quarter of the surface's posting
 FAR_FIELD_VERTICES = 512  # far-field lattice per side at most
-EXPOSURE_PERCENTILE, EXPOSURE_LEVEL = 99.5, 0.9
 
 
 # ---------------------------------------------------------------------------------------------- sun
@@ -206,9 +206,7 @@ def to_gray(radiance: np.ndarray, bits: int = 8) -> tuple[np.ndarray, dict]:
     if bits not in (8, 16):
         raise UserError(f"--bits {bits}: images are 8 or 16 bits")
     full = 2 ** bits - 1
-    vals = radiance[np.isfinite(radiance)][::7]
-    p = float(np.percentile(vals, EXPOSURE_PERCENTILE)) if vals.size else 0.0
-    gain = EXPOSURE_LEVEL / p if p > 0 else 1.0
+    gain = auto_gain(radiance)
     img = np.clip(np.rint(np.nan_to_num(radiance) * (gain * full)), 0, full).astype(np.uint8 if bits == 8 else np.uint16)
     return img, {"mode": "auto", "percentile": EXPOSURE_PERCENTILE, "level": EXPOSURE_LEVEL, "gain": gain,
                  "bits": bits, "definition": "pixel / (2^bits - 1) = gain * radiance [W m^-2 sr^-1], linear"}
@@ -455,11 +453,12 @@ def check_name(name: str, what: str) -> str:
 
 
 def write_map(out: str | os.PathLike, name: str, renderer: SiteRenderer, sun: Sun, result: dict,
-              bits: int = 8) -> list[Path]:
-    """maps/<name>.tif, <name>_depth.tif (product DTM), <name>_truth_depth.tif, <name>.json."""
+              bits: int = 8, image: tuple[np.ndarray, dict] | None = None) -> list[Path]:
+    """maps/<name>.tif, <name>_depth.tif (product DTM), <name>_truth_depth.tif, <name>.json.
+    `image`: (pixels, exposure record) made from the radiance elsewhere (martian_cli.realism)."""
     maps = Path(out) / "maps"
     grid: Grid = result["grid"]
-    img, exposure = to_gray(result["radiance"], bits)
+    img, exposure = image or to_gray(result["radiance"], bits)
     paths = [maps / f"{name}.tif", maps / f"{name}_depth.tif", maps / f"{name}_truth_depth.tif", maps / f"{name}.json"]
     write_geotiff(paths[0], img, grid)
     write_geotiff(paths[1], result["depth"], grid)
@@ -483,12 +482,13 @@ def write_map(out: str | os.PathLike, name: str, renderer: SiteRenderer, sun: Su
 
 
 def write_observation(out: str | os.PathLike, obs_id: str, renderer: SiteRenderer, sun: Sun,
-                      cam: PinholeCamera, pose: Pose, result: dict, bits: int = 8) -> list[Path]:
-    """queries/<id>.png, <id>_depth.npz (key 'depth'), <id>.json."""
+                      cam: PinholeCamera, pose: Pose, result: dict, bits: int = 8,
+                      image: tuple[np.ndarray, dict] | None = None) -> list[Path]:
+    """queries/<id>.png, <id>_depth.npz (key 'depth'), <id>.json; `image` as in write_map."""
     import cv2
 
     q = Path(out) / "queries"
-    img, exposure = to_gray(result["radiance"], bits)
+    img, exposure = image or to_gray(result["radiance"], bits)
     paths = [q / f"{obs_id}.png", q / f"{obs_id}_depth.npz", q / f"{obs_id}.json"]
     ok, png = cv2.imencode(".png", img)
     if not ok:

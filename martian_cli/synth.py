@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import os
+from dataclasses import asdict, dataclass
 
 import cv2
 import numpy as np
@@ -27,7 +28,7 @@ from scipy import fft, ndimage
 from .errors import UserError
 from .frames import MARS_RADIUS_M, Grid, MarsCRS
 from .geotiff import Raster
-from .shading import shade
+from .shading import cast_shadows, shade
 from .site import Site, write_site
 
 TRUTH_RES_M = 0.25
@@ -49,10 +50,37 @@ CRATER_DENSITY_PER_M2 = 2.8e-3  # N(>2 m)
 ROCK_D_RANGE_M = (0.5, 3.0)
 ROCK_SFD_SLOPE = 2.5
 
+# Stereo DTM failures (`stereo_failures=True`). HiRISE stereo DTMs are interpolated wherever correlation
+# fails: in shadows and over smooth, featureless sand (Kirk et al. 2008, JGR 113 E00A24: "areas of
+# poor correlation ... were interpolated"; producers flag them in the figure-of-merit map), and a few
+# blunders (false correlations: pits and spikes of metres) survive editing. Sizes here are ours.
+STEREO_SUN = (35.0, 240.0)  # the stereo pair's sun (elevation, compass azimuth), an afternoon HiRISE pass
+FAILURE_MIN_AREA_M2 = 20.0  # shadows or sand smaller than this still correlate (the matcher's window)
+BLUNDERS_PER_KM2 = 40.0
+BLUNDER_HEIGHT_M = (1.0, 4.0)
+BLUNDER_RADIUS_M = (2.0, 6.0)
+
+
+@dataclass(frozen=True)
+class SiteStyle:
+    """The site's make-up as multipliers of the default site's (1 = default), so training sites can
+    differ in what the ground is made of."""
+
+    craters: float = 1.0  # crater density
+    rocks: float = 1.0  # rock density (background and boulder fields)
+    sand: float = 1.0  # dune-field cover, about proportional (the field's threshold moves)
+    relief: float = 1.0  # amplitude of the swells and bedrock ridges
+
+    def check(self) -> None:
+        for k, v in asdict(self).items():
+            if not (math.isfinite(v) and 0.0 <= v <= 10.0):
+                raise UserError(f"site style {k}={v}: a multiplier in [0, 10] (1 = the default site)")
+
 
 def synth_site(out_dir: str | os.PathLike, seed: int = 0, size_m: float = 512.0,
                bake_sun: tuple[float, float] | None = None, center_lat: float = 18.4,
-               center_lon: float = 77.45, name: str | None = None) -> Site:
+               center_lon: float = 77.45, name: str | None = None, style: SiteStyle = SiteStyle(),
+               stereo_failures: bool = False) -> Site:
     """Generate a synthetic site folder (truth + products) and return it.
 
     The site is centred on (center_lat, center_lon) of a Mars equirectangular CRS with its standard
@@ -81,25 +109,29 @@ def synth_site(out_dir: str | os.PathLike, seed: int = 0, size_m: float = 512.0,
     truth_grid = Grid(x0, y0, TRUTH_RES_M, n, n, crs)
     dtm_grid = Grid(x0, y0, DTM_POST_M, n // 4, n // 4, crs)
 
-    streams = np.random.SeedSequence(seed).spawn(8)
+    streams = np.random.SeedSequence(seed).spawn(9)  # a stream added later keeps the others
     rng = {k: np.random.default_rng(s) for k, s in zip(
-        ("relief", "craters", "sand", "ripples", "rocks", "albedo", "noise", "holes"), streams, strict=True)}
+        ("relief", "craters", "sand", "ripples", "rocks", "albedo", "noise", "holes", "failures"), streams,
+        strict=True)}
 
     res = TRUTH_RES_M
     bedrock = _bedrock_mask(rng["relief"], n, res)
-    relief, fractures = _relief(rng["relief"], n, res, bedrock)
-    craters = _crater_catalogue(rng["craters"], size_m)
+    relief, fractures = _relief(rng["relief"], n, res, bedrock, style.relief)
+    craters = _crater_catalogue(rng["craters"], size_m, style.craters)
     crater_z, floor, halo, wall, bowl = _stamp_craters(n, res, craters)
     fractures *= 1.0 - bowl  # a crater excavates (or its fill buries) the joints it cuts
     ground = relief + crater_z - 0.15 * fractures
-    sand = _sand_mask(rng["sand"], n, res, ground, floor)
+    sand = _sand_mask(rng["sand"], n, res, ground, floor, style.sand)
     ripple_z, crest = _ripples(rng["ripples"], n, res, sand)
-    rocks = _rock_catalogue(rng["rocks"], n, res, size_m, craters, sand)
+    rocks = _rock_catalogue(rng["rocks"], n, res, size_m, craters, sand, style.rocks)
     rock_z = _stamp_rocks(n, res, rocks)
     surface = (ground + ripple_z + rock_z + BASE_ELEVATION_M).astype(np.float32)
     albedo = _albedo(rng["albedo"], n, res, ground, bedrock, fractures, sand, crest, halo, wall, rock_z)
 
     dtm = _product_dtm(surface, sand, rng["noise"], rng["holes"])
+    failed = None
+    if stereo_failures:
+        dtm, failed = _stereo_failures(dtm, surface, sand, rng["failures"])
     shading = None
     if bake_sun is not None:
         shading = shade(surface, res, bake_sun[0], bake_sun[1], sky=BAKE_SKY)
@@ -111,7 +143,8 @@ def synth_site(out_dir: str | os.PathLike, seed: int = 0, size_m: float = 512.0,
         "generator": "martian_cli.synth.synth_site",
         "seed": seed,
         "parameters": {"size_m": size_m, "bake_sun": list(bake_sun) if bake_sun else None,
-                       "center_lat": center_lat, "center_lon": center_lon},
+                       "center_lat": center_lat, "center_lon": center_lon, "style": asdict(style),
+                       "stereo_failures": stereo_failures},
         "truth": {"res_m": TRUTH_RES_M, "base_elevation_m": BASE_ELEVATION_M,
                   "albedo": "float32 normal albedo 0..1",
                   "crater_sfd": {"d_range_m": list(CRATER_D_RANGE_M), "cumulative_slope": CRATER_SFD_SLOPE},
@@ -121,7 +154,11 @@ def synth_site(out_dir: str | os.PathLike, seed: int = 0, size_m: float = 512.0,
             "dtm": {"post_m": DTM_POST_M, "effective_resolution_m": DTM_EFFECTIVE_RES_M,
                     "smoothing_sigma_m": DTM_SMOOTH_SIGMA_M, "noise_rms_m": DTM_NOISE_RMS_M,
                     "noise_correlation_m": DTM_NOISE_CORR_M,
-                    "nodata_fraction": float(np.isnan(dtm).mean())},
+                    "nodata_fraction": float(np.isnan(dtm).mean()),
+                    "stereo_failures": None if failed is None else {
+                        "stereo_sun": list(STEREO_SUN), "interpolated_fraction": failed["interpolated"],
+                        "blunders": failed["blunders"], "blunder_height_m": list(BLUNDER_HEIGHT_M),
+                        "source": "Kirk et al. 2008 (JGR 113 E00A24): interpolated where correlation fails"}},
             "ortho": {"res_m": TRUTH_RES_M, "dn_per_albedo": ORTHO_DN_PER_ALBEDO,
                       "baked_sun": ({"elevation_deg": bake_sun[0], "azimuth_deg": bake_sun[1],
                                      "azimuth_convention": "compass, clockwise from north",
@@ -199,7 +236,7 @@ def _bedrock_mask(rng, n, res):
     return _smoothstep(0.4, 1.0, _smooth_noise(rng, n, res, 60.0, ragged=True))
 
 
-def _relief(rng, n, res, bedrock):
+def _relief(rng, n, res, bedrock, scale=1.0):
     """Smooth multi-scale swells of a few metres, metre-scale hummocks, and on bedrock low ridges;
     also the polygonal fracture network of the bedrock (0..1), which the caller cuts as grooves."""
     base = 2.0 * _spectral_noise(rng, n, res, beta=4.0, outer_m=250.0)
@@ -207,7 +244,7 @@ def _relief(rng, n, res, bedrock):
     ridges = 0.6 * (1.0 - np.abs(_spectral_noise(rng, n, res, beta=3.6, outer_m=40.0))) ** 3
     fractures = _joints(rng, n, res, bedrock > 0.01) * bedrock
     outcrop = _gaussian(bedrock, 1.0 / res)  # outcrops end in slopes, not walls
-    relief = base + hummocks + outcrop * (ridges + 0.12)
+    relief = scale * base + hummocks + outcrop * (scale * ridges + 0.12)
     return relief.astype(np.float32), fractures
 
 
@@ -243,11 +280,11 @@ def _powerlaw(rng, count, lo, hi, slope):
     return lo * (1.0 - u * (1.0 - (hi / lo) ** -slope)) ** (-1.0 / slope)
 
 
-def _crater_catalogue(rng, size_m):
+def _crater_catalogue(rng, size_m, density=1.0):
     lo, hi = CRATER_D_RANGE_M
     margin = 0.5 * hi  # craters centred outside still reach in
     span = size_m + 2 * margin
-    count = rng.poisson(CRATER_DENSITY_PER_M2 * span * span)
+    count = rng.poisson(density * CRATER_DENSITY_PER_M2 * span * span)
     d = _powerlaw(rng, count, lo, hi, CRATER_SFD_SLOPE)
     x = rng.uniform(-margin, size_m + margin, count)  # metres east of the west edge
     y = rng.uniform(-margin, size_m + margin, count)  # metres south of the north edge
@@ -309,9 +346,11 @@ def _crater_rows(cat, grid: Grid):
 
 # ------------------------------------------------------------------------------ sand, ripples
 
-def _sand_mask(rng, n, res, ground, floor):
-    """Where dark sand lies: a dune field, the floors of old craters and topographic lows, 0..1."""
-    field = _smoothstep(0.9, 1.4, _smooth_noise(rng, n, res, 180.0, ragged=True))
+def _sand_mask(rng, n, res, ground, floor, cover=1.0):
+    """Where dark sand lies: a dune field, the floors of old craters and topographic lows, 0..1.
+    `cover` scales the dune field's share: its threshold on unit noise moves by 0.5 per doubling."""
+    shift = 0.5 * math.log2(cover) if cover > 0 else -np.inf
+    field = _smoothstep(0.9 - shift, 1.4 - shift, _smooth_noise(rng, n, res, 180.0, ragged=True))
     lows = _smoothstep(0.8, 2.0, _blur_m(ground, res, 12.0) - ground)
     patchy = _smoothstep(0.0, 1.0, _smooth_noise(rng, n, res, 25.0))
     return np.maximum(np.maximum(field, floor), lows * patchy).astype(np.float32)
@@ -334,7 +373,7 @@ def _ripples(rng, n, res, sand):
 
 # ------------------------------------------------------------------------------------- rocks
 
-def _rock_catalogue(rng, n, res, size_m, craters, sand):
+def _rock_catalogue(rng, n, res, size_m, craters, sand, density=1.0):
     """Rocks: a sparse background, dense boulder fields and blocky ejecta of fresh craters; sand
     buries them."""
     lo, hi = ROCK_D_RANGE_M
@@ -342,7 +381,7 @@ def _rock_catalogue(rng, n, res, size_m, craters, sand):
     fields = _smoothstep(0.6, 1.6, _smooth_noise(rng, n, res, 70.0))
     xs, ys, dmax = [], [], []
     # background + fields: candidates at the field density, thinned by the local density
-    dense, sparse = 0.12, 0.004
+    dense, sparse = 0.12 * density, 0.004 * density
     m = rng.poisson(dense * area)
     x, y = rng.uniform(0, size_m, m), rng.uniform(0, size_m, m)
     idx_r, idx_c = (y / res).astype(int), (x / res).astype(int)
@@ -354,7 +393,7 @@ def _rock_catalogue(rng, n, res, size_m, craters, sand):
     for cx, cy, d, s in zip(craters["x"], craters["y"], craters["d"], craters["s"], strict=True):
         if s > 0.3 or d < 8.0:
             continue
-        k = rng.poisson(0.25 * d * d * (1.0 - s / 0.3))
+        k = rng.poisson(density * 0.25 * d * d * (1.0 - s / 0.3))
         r = 0.5 * d * (0.85 + rng.pareto(2.0, k) * 0.6)
         a = rng.uniform(0, 2 * np.pi, k)
         xs.append(cx + r * np.cos(a))
@@ -448,6 +487,38 @@ def _product_dtm(surface, sand, rng_noise, rng_holes):
         patch = dtm[r0:r0 + rows.shape[0], c0:c0 + rows.shape[1]]
         patch[np.hypot(rows - r, cols - c) < radius * wobble] = np.nan
     return dtm.astype(np.float32)
+
+
+def _stereo_failures(dtm, surface, sand, rng):
+    """Where a stereo pair fails to correlate (cast shadows under the pair's sun, broad featureless
+    sand), the DTM is interpolated across from the edges; plus a few blunders. Returns the DTM and a
+    summary (the share of posts interpolated, the blunder count)."""
+    m = dtm.shape[0]
+    shadow = cast_shadows(surface, TRUTH_RES_M, *STEREO_SUN)
+    bad = (shadow.reshape(m, 4, m, 4).mean(axis=(1, 3)) > 0.5) | (sand[2::4, 2::4] > 0.8)
+    bad = ndimage.binary_opening(bad, iterations=1)  # isolated posts still correlate
+    labels, count = ndimage.label(bad)
+    if count:
+        sizes = ndimage.sum(bad, labels, index=np.arange(1, count + 1)) * DTM_POST_M**2
+        bad = np.isin(labels, 1 + np.nonzero(sizes >= FAILURE_MIN_AREA_M2)[0])
+    out = dtm.copy()
+    if bad.any():  # membrane interpolation from the failed area's edges, as a stereo pipeline fills
+        filled = np.where(bad | np.isnan(dtm), np.nan, dtm)
+        valid = ~np.isnan(filled)
+        idx = ndimage.distance_transform_edt(~valid, return_distances=False, return_indices=True)
+        guess = filled[tuple(idx)]
+        for _ in range(200):
+            guess[bad] = _gaussian(guess, 2.0)[bad]
+        out[bad] = guess[bad]
+        out[np.isnan(dtm)] = np.nan
+    count = rng.poisson(BLUNDERS_PER_KM2 * (m * DTM_POST_M) ** 2 / 1e6)
+    yy, xx = np.mgrid[0:m, 0:m]
+    for _ in range(count):
+        r, c = rng.uniform(0, m, 2)
+        radius = rng.uniform(*BLUNDER_RADIUS_M) / DTM_POST_M
+        h = rng.uniform(*BLUNDER_HEIGHT_M) * rng.choice([-1.0, 1.0])
+        out += (h * np.exp(-0.5 * ((yy - r) ** 2 + (xx - c) ** 2) / radius**2)).astype(np.float32)
+    return out.astype(np.float32), {"interpolated": round(float(bad.mean()), 4), "blunders": int(count)}
 
 
 def _ortho_dn(albedo, shading):

@@ -26,18 +26,18 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from geoloftr.preprocess import declared_bits, image_bits, resize_image, to_uint8, window_depth
 from martian_cli.errors import UserError
 from martian_cli.fileio import atomic_path, read_json, write_json
 from martian_cli.frames import Grid, PinholeCamera, camera_from_dict
-from martian_cli.geotiff import Raster, read_geotiff, read_grid
+from martian_cli.geotiff import Raster, read_dtype, read_geotiff, read_grid
 from martian_cli.progress import progress_bar
 from martian_cli.relight import RelightConfig, check_sun, map_sun_from_metadata
 from martian_cli.relight import relight as relight_image
 
 from .cache import FeatureCache, key_hash, relit_key
-from .geometry import Elevation, backproject_map, intersect_terrain, open_elevation, solve_pnp
+from .geometry import Elevation, backproject_map, intersect_terrain, map_sidecar, open_elevation, solve_pnp
 from .matchers import Matcher, Matches, default_matcher, make_matcher
-from .matchers.base import to_uint8
 from .search import Window, layout_windows, search_area, window_shape
 
 
@@ -82,7 +82,7 @@ def read_query(path: str | os.PathLike) -> np.ndarray:
     img = cv2.imread(str(path), cv2.IMREAD_ANYDEPTH | cv2.IMREAD_GRAYSCALE)
     if img is None:
         raise UserError(f"{path}: not a readable image (PNG or TIFF expected)")
-    return to_uint8(img)
+    return to_uint8(img, image_bits(img))
 
 
 def load_camera(camera, query_path: str | os.PathLike | None) -> PinholeCamera:
@@ -184,7 +184,7 @@ def prepare_query(image: np.ndarray, long_side: int, yaw_deg: float | None = Non
     if s != 1.0:
         new = (max(8, int(round(img.shape[1] * s))), max(8, int(round(img.shape[0] * s))))
         sx, sy = new[0] / img.shape[1], new[1] / img.shape[0]
-        img = cv2.resize(img, new, interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
+        img = resize_image(img, *new)
         # cv2.resize maps pixel centres: u' = (u + 0.5) s - 0.5
         A = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]]) @ A
     return img, A
@@ -192,15 +192,6 @@ def prepare_query(image: np.ndarray, long_side: int, yaw_deg: float | None = Non
 
 def _apply(A: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return pts @ A[:2, :2].T + A[:2, 2]
-
-
-def depth_normalized(elevation: np.ndarray, z_top: float, size: tuple[int, int]) -> np.ndarray:
-    """Orthographic depth below `z_top`, resized to `size` (w, h), divided by its max; invalid -> 0."""
-    depth = np.float32(z_top) - elevation
-    depth = cv2.resize(depth, size, interpolation=cv2.INTER_LINEAR)
-    depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
-    peak = float(np.abs(depth).max())
-    return depth / peak if peak > 0 else depth
 
 
 def select_confident(conf: np.ndarray, start: float, step: float, min_count: int) -> tuple[np.ndarray, float]:
@@ -250,7 +241,7 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
 
     # -- inputs (all checks before any work, so bad input fails fast with one line)
     query_path = None if isinstance(query, np.ndarray) else Path(query)
-    image = to_uint8(query) if query_path is None else read_query(query_path)
+    image = to_uint8(query, image_bits(query)) if query_path is None else read_query(query_path)
     cam = load_camera(camera, query_path)
     if image.shape != (cam.height, cam.width):
         raise UserError(f"the camera is {cam.width}x{cam.height} px but the query image is "
@@ -462,11 +453,13 @@ def _relit_area(map_path: Path, grid: Grid, box, elevation: Elevation, suns, rcf
 
 
 def _map_reader(map_path: Path, relit: np.ndarray | None = None, box=None):
-    """window -> its map pixels: read from the GeoTIFF, or cut from `relit` (the map's pixels in `box`)."""
+    """window -> its map pixels as uint8 (one intensity scale for the whole map: its declared bit depth),
+    read from the GeoTIFF, or cut from `relit` (the map's pixels in `box`)."""
+    bits = declared_bits(map_sidecar(map_path), read_dtype(map_path))
     if relit is None:
-        return lambda w: read_geotiff(map_path, w.box).data
+        return lambda w: to_uint8(read_geotiff(map_path, w.box).data, bits)
     c0, r0 = box[:2]
-    return lambda w: relit[w.row0 - r0:w.row0 - r0 + w.height, w.col0 - c0:w.col0 - c0 + w.width]
+    return lambda w: to_uint8(relit[w.row0 - r0:w.row0 - r0 + w.height, w.col0 - c0:w.col0 - c0 + w.width], bits)
 
 
 def _query_problem(image: np.ndarray, cfg: LocalizeConfig) -> str | None:
@@ -487,17 +480,18 @@ def _no_match_reason(counts: dict) -> str:
 
 def _read_window(read_map, grid: Grid, w: Window, elevation: Elevation, cfg: LocalizeConfig,
                  uses_depth: bool) -> dict | str:
-    """A window ready to encode, or the name of the counter it is skipped under."""
+    """A window ready to encode (made as geoloftr.preprocess makes triplets), or the name of the counter
+    it is skipped under."""
     wgrid = w.grid(grid)
     elev = elevation.window(wgrid)
     if np.mean(~np.isfinite(elev)) >= cfg.max_invalid_elevation:
         return "skipped_invalid_elevation"
-    img = to_uint8(read_map(w))
+    img = read_map(w)
     if np.mean(img <= cfg.shadow_intensity) >= cfg.max_shadow:
         return "skipped_shadow"
     small, A = prepare_query(img, cfg.resize_long_side)  # the same resize as the query's
     sx, sy = A[0, 0], A[1, 1]
-    depth = depth_normalized(elev, elevation.z_top, (small.shape[1], small.shape[0])) if uses_depth else None
+    depth = window_depth(elev, elevation.z_top, small.shape[1], small.shape[0]) if uses_depth else None
     return {"window": w, "grid": wgrid, "elevation": elev, "image": small, "depth": depth, "scale": (sx, sy)}
 
 

@@ -5,7 +5,8 @@ import torch
 
 from geoloftr.config import get_config
 from geoloftr.losses import coarse_loss, coarse_supervision, fine_loss, fine_targets, loftr_loss
-from geoloftr.model import GeoLoFTR, LoFTR, coarse_cell_pixels, normalize_depth
+from geoloftr.model import GeoLoFTR, LoFTR, coarse_cell_pixels
+from geoloftr.preprocess import normalize_depth
 
 HW_C = (4, 6)  # a 32 x 48 px image
 
@@ -134,7 +135,7 @@ def test_training_learns_a_shift(cls):
     g = torch.Generator().manual_seed(3)
     image = torch.rand(2, 1, 64, 72, generator=g)
     query, window = image[..., :64], image[..., 8:]  # window pixel x = query pixel x - 8
-    depth = normalize_depth(torch.rand(2, 1, 64, 64, generator=g) + 1)
+    depth = torch.from_numpy(normalize_depth((torch.rand(2, 1, 64, 64, generator=g) + 1).numpy()))
     hw = (8, 8)
     cells = coarse_cell_pixels(hw).expand(2, -1, -1)
     gt = coarse_supervision(cells - torch.tensor([8.0, 0.0]), cells + torch.tensor([8.0, 0.0]), hw, hw)

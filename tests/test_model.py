@@ -5,7 +5,8 @@ import pytest
 import torch
 
 from geoloftr.config import get_config
-from geoloftr.model import GeoLoFTR, LoFTR, build_model, coarse_cell_pixels, normalize_depth
+from geoloftr.model import GeoLoFTR, LoFTR, build_model, coarse_cell_pixels
+from geoloftr.preprocess import normalize_depth
 from martian_cli.errors import UserError
 
 H, W = 64, 96
@@ -29,7 +30,7 @@ def pair():
     return {
         "image0": torch.rand(2, 1, H, W, generator=g),
         "image1": torch.rand(2, 1, H, W, generator=g),
-        "depth1": normalize_depth(torch.rand(2, 1, H, W, generator=g) * 50 + 100),
+        "depth1": torch.from_numpy(normalize_depth((torch.rand(2, 1, H, W, generator=g) * 50 + 100).numpy())),
     }
 
 
@@ -174,11 +175,7 @@ def test_keypoints_in_pixel_frame(model, pair):
     assert ((out["mkpts1"] - cell1).abs() <= 4 + 1e-5).all()
 
 
-def test_normalize_depth():
-    d = torch.tensor([[[[10.0, 20.0], [float("nan"), 40.0]]]])
-    n = normalize_depth(d)
-    assert torch.equal(n, torch.tensor([[[[0.25, 0.5], [0.0, 1.0]]]]))
-    # NaN given straight to the model is treated the same way, never propagated
+def test_nan_depth_given_straight_to_the_model_is_never_propagated():
     model = GeoLoFTR(get_config("tiny")).eval()
     with torch.no_grad():
         m = model.encode_map(torch.rand(1, 1, 64, 64), torch.full((1, 1, 64, 64), float("nan")))

@@ -262,23 +262,6 @@ def test_sun_offset_filter_and_wrap(renders, tmp_path):
     assert {e["map"] for e in tp.TripletDataset(out, "all").entries} == {"m_el60_az90"}
 
 
-@pytest.mark.parametrize("shape,size", [((480, 640), (160, 120)), ((301, 401), (640, 480)), ((750, 1000), (640, 480))])
-def test_depth_resampling_is_bilinear_point_sampling(shape, size):
-    """Window depths are sampled at the resized pixel centres, NaN next to a hole, never averaged."""
-    from martian_cli.site import sample_pixels
-
-    rng = np.random.default_rng(2)
-    depth = (rng.normal(size=shape) + 30.0).astype(np.float32)
-    depth[40:50, 60:64] = np.nan
-    got = tp.resample_centres(depth, *size)
-    h, w = shape
-    cols = np.clip((np.arange(size[0]) + 0.5) * w / size[0] - 0.5, 0, w - 1)
-    rows = np.clip((np.arange(size[1]) + 0.5) * h / size[1] - 0.5, 0, h - 1)
-    ref = sample_pixels(depth, *np.meshgrid(cols, rows))
-    assert np.array_equal(np.isnan(got), np.isnan(ref))
-    np.testing.assert_allclose(got[~np.isnan(ref)], ref[~np.isnan(ref)], atol=1e-4)
-
-
 def test_overlap_of_polygons():
     square = np.array([[0, 0], [10, 0], [10, 10], [0, 10]], float)
     assert tp.overlap_fraction(square, (5, 5, 15, 15)) == pytest.approx(0.25)

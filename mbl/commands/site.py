@@ -51,13 +51,23 @@ def synth_cmd(
     size: float = typer.Option(512.0, help="Side of the square site in metres (whole metres, 32..2048)."),
     bake_sun: str = typer.Option(None, help="Bake acquisition shading into the ortho: EL,AZ in degrees (elevation "
                                             "above the horizon, azimuth clockwise from north). Default: pure albedo."),
+    craters: float = typer.Option(1.0, help="Crater density, a multiplier of the default site's (0-10)."),
+    rocks: float = typer.Option(1.0, help="Rock density, a multiplier of the default site's (0-10)."),
+    sand: float = typer.Option(1.0, help="Dune-field cover, a multiplier of the default site's (0-10)."),
+    relief: float = typer.Option(1.0, help="Height of the swells and ridges, a multiplier of the default site's (0-10)."),
+    stereo_failures: bool = typer.Option(False, help="Give the product DTM a stereo DTM's failures: interpolated "
+                                                     "patches in shadow and featureless sand, and a few metre-high "
+                                                     "blunders (off: smooth noise and holes only)."),
 ):
     """A procedural Mars-like site (fractal relief, craters, boulders, dunes, albedo units)."""
     sun = parse_floats(bake_sun, 2, "--bake-sun")
-    check_out_folder(out_dir)
-    from martian_cli.synth import synth_site  # load the generator only for this command
+    from martian_cli.synth import SiteStyle, synth_site  # load the generator only for this command
 
-    _print_site(synth_site(out_dir, seed=seed, size_m=size, bake_sun=sun))
+    style = SiteStyle(craters=craters, rocks=rocks, sand=sand, relief=relief)
+    style.check()
+    check_out_folder(out_dir)
+    _print_site(synth_site(out_dir, seed=seed, size_m=size, bake_sun=sun, style=style,
+                           stereo_failures=stereo_failures))
 
 
 def register(app: typer.Typer) -> None:

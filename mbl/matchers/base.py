@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from geoloftr.preprocess import to_uint8
+
 Features = dict[str, np.ndarray]
 
 
@@ -71,24 +73,6 @@ class Matcher:
         """Match one query image against one map window (uint8 or float grayscale images)."""
         return self.match_features(self.encode_query(to_uint8(query_img)),
                                    self.encode_window(to_uint8(window_img), window_depth_norm))
-
-
-def to_uint8(image: np.ndarray) -> np.ndarray:
-    """Grayscale uint8. Integer images are scaled from the bit depth their maximum implies (a 10- or 12-bit
-    camera often writes 16-bit files; full 16-bit data is scaled by 1/257); float is read as [0, 1] when its
-    max is <= 1, else [0, 255]."""
-    img = np.asarray(image)
-    if img.ndim == 3:  # a channel axis: the mean of the colour channels (Mars images are near-grey)
-        img = img[..., 0] if img.shape[2] == 1 else img[..., :3].mean(axis=2).astype(img.dtype)
-    if img.dtype == np.uint8:
-        return img
-    if img.dtype.kind in "ui" and img.size:
-        bits = max(8, int(np.ceil(np.log2(float(img.max()) + 1.0))))
-        return np.clip(np.round(img.astype(np.float64) * (255.0 / (2**bits - 1))), 0, 255).astype(np.uint8)
-    f = np.nan_to_num(img.astype(np.float32), nan=0.0)
-    if f.size and f.max() <= 1.0:
-        f = f * 255.0
-    return np.clip(np.round(f), 0, 255).astype(np.uint8)
 
 
 def image_tensor(image: np.ndarray, device="cpu"):

@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# Rebuild the shipped Geo-LoFTR / LoFTR weights (issue 12) with one command. Every step resumes where it
+# stopped (sites are kept, renders and triplets skip what their manifests list, training takes --resume).
+#   sites | renders | triplets | train | val | all (default: all, in that order)
+# Override from the environment: OUT (work folder), JOBS (parallel shards, default 2), STEPS.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+MM=${MM:-.venv/bin/mars-mbl}
+PY=${PY:-.venv/bin/python}
+OUT=${OUT:-work-data/train12}
+JOBS=${JOBS:-2}
+STEPS=${STEPS:-3000}
+STAGE=${1:-all}
+SITES=$($PY -c "import tomllib; d = tomllib.load(open('configs/train_sites.toml', 'rb'))
+for s in d['site']: print(s['seed'], d['size_m'], s['craters'], s['rocks'], s['sand'], s['relief'])")
+
+want() { [ "$STAGE" = all ] || [ "$STAGE" = "$1" ]; }
+mkdir -p "$OUT/logs"
+shards() {  # NAME COMMAND...: run JOBS shards of a sharded command side by side, one thread each
+  local name=$1 pids=() k; shift
+  for ((k = 0; k < JOBS; k++)); do
+    OMP_NUM_THREADS=1 "$@" --shard "$k/$JOBS" > "$OUT/logs/$name-$k.log" 2>&1 & pids+=($!)
+  done
+  for p in "${pids[@]}"; do wait "$p"; done
+}
+
+if want sites; then
+  while read -r seed size craters rocks sand relief; do
+    [ -f "$OUT/site$seed/site.json" ] || $MM site synth --seed "$seed" --size "$size" --craters "$craters" \
+      --rocks "$rocks" --sand "$sand" --relief "$relief" --stereo-failures --out "$OUT/site$seed"
+  done <<< "$SITES"
+fi
+if want renders; then
+  while read -r seed _; do
+    shards "render$seed" $MM render dataset --config configs/train_suns.toml --site "$OUT/site$seed" --seed "$seed" \
+      --out "$OUT/renders$seed"
+  done <<< "$SITES"
+fi
