@@ -352,15 +352,19 @@ def _triplet_arrays(pq: PreparedQuery, m: MapRender, window, product: np.ndarray
 
 # -------------------------------------------------------------------------------------- writer
 
-def make_triplets(renders: str | Path, out: str | Path, *, size: tuple[int, int] = (640, 480),
+def make_triplets(renders: str | Path | list, out: str | Path, *, size: tuple[int, int] = (640, 480),
                   windows_per_query: int = 2, min_overlap: float = 0.25, sun_offsets: str | None = None,
                   altitude_range: tuple[float, float] = (64.0, 200.0), seed: int = 0, shard: str | None = None,
                   val_fraction: float = 0.02, per_file: int = 256, relight: bool = False,
-                  progress: bool = True) -> dict:
+                  maps_per_query: int | None = None, progress: bool = True) -> dict:
     """Write triplets for every (query, map) pair into `out`; returns a summary.
 
+    renders: one renders folder, or several (sites): queries pair only with maps of their own folder, and
+    with several folders query ids and map names carry their folder's name (`renders3/obs_000012`).
     relight: I_B is the map window relit to the query's sun from the map's product DTM (issue 7: train
     Geo-LoFTR for `localize --relight`), not the map as rendered.
+    maps_per_query: pair each query with this many of the maps its sun-offset filter leaves (default:
+    all), drawn so every illumination change (|dAZ| in 45 deg bins x the map's elevation) is as likely.
 
     Everything is checked before anything is written; a rerun resumes (parts already listed in the
     manifest are skipped), and must use the same settings.
@@ -376,15 +380,30 @@ def make_triplets(renders: str | Path, out: str | Path, *, size: tuple[int, int]
         raise UserError(f"--val-fraction {val_fraction}: must lie in [0, 1)")
     if not 0 < altitude_range[0] <= altitude_range[1]:
         raise UserError(f"--altitude-range {altitude_range}: need 0 < MIN <= MAX metres")
+    if maps_per_query is not None and maps_per_query < 1:
+        raise UserError(f"--maps-per-query {maps_per_query}: need at least 1")
     k_shard, n_shard = parse_shard(shard)
     el_r, az_r = parse_sun_offsets(sun_offsets)
-    queries, maps = scan_renders(renders)
+    folders = [Path(r) for r in renders] if isinstance(renders, (list, tuple)) else [Path(renders)]
+    if not folders:
+        raise UserError("give at least one --renders folder")
+    if len({f.resolve().name for f in folders}) != len(folders):
+        raise UserError("--renders folders must have different names: triplets name queries by their folder")
     pairs = []
-    for q in queries:
-        for m in maps:
-            d_el, d_az = sun_offset(q.sun, m.sun)
-            if el_r[0] <= d_el <= el_r[1] and az_r[0] <= abs(d_az) <= az_r[1]:
-                pairs.append((q, m, (d_el, d_az)))
+    for folder in folders:
+        queries, maps = scan_renders(folder)
+        if len(folders) > 1:
+            queries = [dataclasses.replace(q, id=f"{folder.resolve().name}/{q.id}") for q in queries]
+            maps = [dataclasses.replace(m, name=f"{folder.resolve().name}/{m.name}") for m in maps]
+        for q in queries:
+            mine = []
+            for m in maps:
+                d_el, d_az = sun_offset(q.sun, m.sun)
+                if el_r[0] <= d_el <= el_r[1] and az_r[0] <= abs(d_az) <= az_r[1]:
+                    mine.append((q, m, (d_el, d_az)))
+            if maps_per_query is not None:
+                mine = _spread_over_sun_changes(mine, maps_per_query, np.random.default_rng(_seed_of(seed, q.id)))
+            pairs += mine
     if not pairs:
         raise UserError(f"--sun-offsets {sun_offsets!r} leaves no (query, map) pair; widen it")
     out = Path(out)
@@ -392,6 +411,9 @@ def make_triplets(renders: str | Path, out: str | Path, *, size: tuple[int, int]
             "min_overlap": min_overlap, "sun_offsets": [list(el_r), list(az_r)],
             "altitude_range": list(altitude_range), "seed": seed, "val_fraction": val_fraction,
             "per_file": per_file}
+    if maps_per_query is not None or len(folders) > 1:  # recorded only when used: older folders still resume
+        meta["renders"] = [str(f) for f in folders]
+        meta["maps_per_query"] = maps_per_query
     if relight:  # recorded only when on, so folders made before the option still resume
         meta["relight"] = {"enabled": True, "config": dataclasses.asdict(RelightConfig())}
     done = _check_resume(out, meta)
@@ -426,6 +448,7 @@ def make_triplets(renders: str | Path, out: str | Path, *, size: tuple[int, int]
                         for n in WINDOW_ARRAYS:
                             _write_array(zf, f"t{len(index):03d}/{n}", trip[n])
                         index.append({"query": q.id, "map": m.name, "sun_offset": {"el": d_el, "az": d_az},
+                                      "query_sun": list(q.sun), "map_sun": list(m.sun),
                                       "overlap": round(float(trip["overlap"]), 4),
                                       "window": [int(v) for v in trip["window"]],
                                       "res_m": [round(float(v), 5) for v in trip["res1"]],
@@ -439,6 +462,23 @@ def make_triplets(renders: str | Path, out: str | Path, *, size: tuple[int, int]
             "pairs": len(pairs), "shard": f"{k_shard}/{n_shard}"}
 
 
+def sun_change_bin(d_az: float, map_el: float) -> tuple[int, float]:
+    """The illumination-change cell of a (query, map) pair: |dAZ| to the nearest 45 deg, and the map EL."""
+    return int(45 * round(abs(d_az) / 45.0)), float(map_el)
+
+
+def _spread_over_sun_changes(pairs: list, k: int, rng: np.random.Generator) -> list:
+    """k of one query's (query, map, offset) pairs, without replacement, each sun-change cell
+    (`sun_change_bin`) as likely as any other whatever its number of maps; kept in map order."""
+    if len(pairs) <= k:
+        return pairs
+    cells = [sun_change_bin(off[1], m.sun[0]) for _, m, off in pairs]
+    count = {c: cells.count(c) for c in cells}
+    w = np.array([1.0 / count[c] for c in cells])
+    pick = rng.choice(len(pairs), size=k, replace=False, p=w / w.sum())
+    return [pairs[i] for i in sorted(pick)]
+
+
 def _write_array(zf: zipfile.ZipFile, name: str, arr: np.ndarray) -> None:
     """One array of an .npz (np.load reads it). Deflate level 1: 3-5x quicker than the level 6 of
     np.savez_compressed, within a few % of its size on these arrays."""
@@ -450,7 +490,8 @@ def _check_resume(out: Path, meta: dict) -> set[str]:
     """Parts already made (by any shard); refuse to mix triplets of other settings into `out`."""
     path = out / "manifest.json"
     if not path.exists():
-        if out.exists() and any(out.iterdir()) and not (out / "manifest.d").exists():
+        # an interrupted first run leaves only parts/ (unfinished files under temporary names): resumable
+        if out.exists() and {p.name for p in out.iterdir()} - {"parts", "manifest.d"}:
             raise UserError(f"{out}: exists and is not a triplets folder; choose a new --out")
         return set()
     old = read_json(path)

@@ -74,6 +74,11 @@ class DatasetConfig:
             raise UserError(f"altitude_m {list(self.altitude_m)}: altitudes above ground must be positive")
         for el in (*self.obs_sun_el_deg, *self.map_sun_el_deg):
             check_elevation(el)
+        lo = 0.0 if self.az_convention == "compass" else -360.0  # the paper's azimuths may be negative
+        for az in (*self.obs_sun_az_deg, *self.map_sun_az_deg):
+            if not lo <= az <= 360.0:
+                raise UserError(f"sun azimuth {az} deg is outside {lo:g}..360 deg ({self.az_convention}); "
+                                "give azimuths in degrees within one turn")
         if self.bits not in (8, 16):
             raise UserError(f"bits {self.bits}: images are 8 or 16 bits")
 

@@ -36,3 +36,19 @@ if want renders; then
       --out "$OUT/renders$seed"
   done <<< "$SITES"
 fi
+RENDERS=()
+while read -r seed _; do RENDERS+=(--renders "$OUT/renders$seed"); done <<< "$SITES"
+if want triplets; then  # 320x240 triplets, each query with 8 maps spread over the sun changes
+  shards triplets $MM make-triplets "${RENDERS[@]}" --out "$OUT/triplets" --size 320x240 --windows-per-query 1 \
+    --min-overlap 0.3 --maps-per-query 8 --val-fraction 0.05 --seed 0
+fi
+train() {  # MODEL CONFIG RUN: one thread each, so the runs share the CPU side by side; resumes
+  local resume=""; [ -f "$3/last.pt" ] && resume="--resume"
+  OMP_NUM_THREADS=1 $MM train --model "$1" --config "$2" --triplets "$OUT/triplets" --out "$3" --steps "$STEPS" \
+    --batch 4 --lr 6e-4 --val-every 100 --ckpt-every 25 --seed 0 $resume > "$OUT/logs/train-$(basename "$3").log" 2>&1
+}
+if want train; then  # the paper's ablation: Geo-LoFTR and LoFTR, same data, recipe, steps and seed
+  train geoloftr aliked "$OUT/runs/geoloftr-aliked" &
+  train loftr aliked "$OUT/runs/loftr-aliked" &
+  wait
+fi

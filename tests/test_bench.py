@@ -296,3 +296,51 @@ def test_default_matchers_carry_the_relit_baselines():
     names = default_matchers({})
     assert {"sift", "disk-lg", "geoloftr"} <= set(names)  # the shipped weights make geoloftr available
     assert [n for n in names if n.endswith("+relight")] == ["sift+relight", "disk-lg+relight", "geoloftr+relight"]
+
+
+# ----------------------------------------------------------------------------------- sun-val
+
+@pytest.fixture(scope="module")
+def sun_triplets(tmp_path_factory):
+    from test_triplets import BASE, run_cli, write_fake_renders
+
+    root = tmp_path_factory.mktemp("sunval")
+    renders = write_fake_renders(root / "renders")
+    for name, extra in (("plain", ()), ("relit", ("--relight",))):
+        res = run_cli("--renders", renders, "--out", root / name, *BASE, *extra)
+        assert res.exit_code == 0, res.output
+    return root
+
+
+def test_sun_val_scores_every_matcher_on_the_same_windows_by_sun_change(sun_triplets, tmp_path):
+    from mbl.bench.sunval import run_sun_val
+
+    res = run_sun_val(sun_triplets / "plain", tmp_path, {"sift": ("sift", None)}, relit=sun_triplets / "relit",
+                      progress=False)
+    assert set(res["by_d_az"]) == {"sift", "sift+relight"}
+    assert set(res["by_d_az"]["sift"]) == {"0", "90"}  # maps at the query's azimuth and 90 deg off it
+    same = res["by_d_az"]["sift"]["0"]
+    assert same["p3"] > 0.9 and same["right3"] > 10  # the same sun and exact renders: SIFT is right
+    assert len({r["triplet"] for r in res["rows"]}) == res["pairs"]
+    for f in ("sun_val.json", "sun_val.md", "sun_val.png"):
+        assert (tmp_path / f).stat().st_size > 0
+    assert "P@3px by azimuth change" in (tmp_path / "sun_val.md").read_text()
+
+
+def test_sun_val_refuses_triplets_without_suns_and_unmatched_relit_folders(sun_triplets, tmp_path):
+    import shutil
+
+    from mbl.bench.sunval import run_sun_val
+
+    old = tmp_path / "old"
+    shutil.copytree(sun_triplets / "plain", old)
+    m = json.loads((old / "manifest.json").read_text())
+    for item in m["items"].values():
+        for t in item["triplets"]:
+            t.pop("query_sun"), t.pop("map_sun")
+    (old / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(UserError, match="carry no suns"):
+        run_sun_val(old, tmp_path / "o", {"sift": ("sift", None)}, progress=False)
+    with pytest.raises(UserError, match="was not made with"):
+        run_sun_val(sun_triplets / "plain", tmp_path / "o", {"sift": ("sift", None)}, relit=sun_triplets / "plain",
+                    progress=False)

@@ -206,3 +206,29 @@ def test_default_site_is_made_once_and_cached(default_site_env):
     stamp = (site.folder / "site.json").stat().st_mtime_ns
     again = default_site()
     assert again.folder == site.folder and (site.folder / "site.json").stat().st_mtime_ns == stamp
+
+
+def test_site_style_changes_the_make_up(tmp_path):
+    from martian_cli.synth import SiteStyle
+
+    base = synth_site(tmp_path / "base", seed=5, size_m=128.0)
+    rough = synth_site(tmp_path / "rough", seed=5, size_m=128.0, style=SiteStyle(rocks=3.0, relief=2.0))
+    pb, pr = base.meta["provenance"]["truth"], rough.meta["provenance"]["truth"]
+    assert pr["n_rocks"] > 2 * pb["n_rocks"]
+    assert base.read("truth_surface").data.std() < rough.read("truth_surface").data.std()
+    with pytest.raises(UserError, match="site style"):
+        SiteStyle(sand=-1.0).check()
+
+
+def test_stereo_failures_interpolate_and_blunder_only_when_asked(tmp_path):
+    plain = synth_site(tmp_path / "plain", seed=6, size_m=256.0)
+    failed = synth_site(tmp_path / "failed", seed=6, size_m=256.0, stereo_failures=True)
+    info = failed.meta["provenance"]["products"]["dtm"]["stereo_failures"]
+    assert plain.meta["provenance"]["products"]["dtm"]["stereo_failures"] is None
+    assert 0.0 < info["interpolated_fraction"] < 0.5
+    a, b = plain.read("dtm").data, failed.read("dtm").data
+    assert np.array_equal(np.isnan(a), np.isnan(b))  # holes stay holes
+    changed = np.abs(a - b) > 0.05
+    assert changed.mean() > 0.01
+    # the truth and the ortho are the same site
+    assert plain.path("ortho").read_bytes() == failed.path("ortho").read_bytes()

@@ -388,3 +388,27 @@ def test_relit_windows_look_like_the_query_under_an_opposite_sun(real_renders, t
         gain.append(np.median(ncc_relit) - np.median(ncc_plain))
     assert json.loads((relit / "manifest.json").read_text())["meta"]["relight"]["enabled"] is True
     assert min(gain) > 0.5, gain  # the shading of opposite suns anti-correlates: relit, it correlates
+
+
+def test_several_sites_pair_only_within_a_site_and_spread_over_sun_changes(tmp_path):
+    a = write_fake_renders(tmp_path / "siteA")
+    b = write_fake_renders(tmp_path / "siteB")
+    out = tmp_path / "both"
+    res = run_cli("--renders", a, "--renders", b, "--out", out, *BASE, "--maps-per-query", "1")
+    assert res.exit_code == 0, res.output
+    entries = tp.TripletDataset(out, "all").entries
+    assert {e["query"].split("/")[0] for e in entries} == {"siteA", "siteB"}
+    for e in entries:
+        assert e["query"].split("/")[0] == e["map"].split("/")[0]
+        assert e["query_sun"] == list(QUERY_SUN) and tuple(e["map_sun"]) in MAPS.values()
+    # one map per query: 3 queries x 2 sites, 3 windows each
+    assert len({(e["query"], e["map"]) for e in entries}) == 6
+    assert run_cli("--renders", a, "--renders", a, "--out", tmp_path / "x", *BASE).exit_code == 2
+
+
+def test_an_interrupted_first_run_resumes(renders, tmp_path):
+    out = tmp_path / "t"
+    (out / "parts").mkdir(parents=True)
+    (out / "parts" / ".part-000000.npz.tmp").write_bytes(b"half")
+    res = run_cli("--renders", renders, "--out", out, *BASE)
+    assert res.exit_code == 0, res.output

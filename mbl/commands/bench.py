@@ -137,6 +137,49 @@ def register(app: typer.Typer) -> None:
         out.print((out_dir / "val.md").read_text(), highlight=False, markup=False)
         console.print(f"wrote {out_dir / 'val.json'} and {out_dir / 'val.md'}", highlight=False)
 
+    @bench.command("sun-val")
+    @user_errors
+    def sun_val_cmd(
+        triplets: Path = typer.Option(..., "--triplets", help="Triplets of a benchmark site (seed 100+) from "
+                                      "`make-triplets` (configs/bench_val_dataset.toml renders); all are scored."),
+        relit: Optional[Path] = typer.Option(None, "--relit", help="The same triplets made with --relight: every "
+                                             "matcher also runs as NAME+relight on them."),
+        matcher: List[str] = typer.Option([], "--matcher", help="A registry matcher (geoloftr, loftr, sift, disk-lg, "
+                                          "aliked-lg), repeated; shipped weights for loftr/geoloftr."),
+        checkpoint: List[str] = typer.Option([], "--checkpoint", help="LABEL=KIND:CKPT, repeated: a loftr/geoloftr "
+                                             "checkpoint scored as LABEL (e.g. geo-new=geoloftr:runs/geo/best.pt)."),
+        max_pairs: Optional[int] = typer.Option(None, "--max-pairs", help="Score at most this many triplets "
+                                                "(a count), spread over the folder. Default: all."),
+        threads: Optional[int] = typer.Option(None, "--threads", help="PyTorch CPU threads (a count, >= 1)."),
+        out_dir: Path = typer.Option(Path("results/sun-val"), "--out", help="Folder for sun_val.json/.md/.png."),
+    ):
+        """Match precision at 1 and 3 px of every matcher on the same held-out triplets, binned by the sun
+        change between query and map (|dAZ| in 45 deg bins, map elevation): a cheap ranking under a moved sun."""
+        from mbl.bench.sunval import run_sun_val
+        from mbl.matchers import MATCHERS
+
+        if threads is not None:
+            if threads < 1:
+                raise UserError(f"--threads {threads}: need at least 1")
+            import torch
+
+            torch.set_num_threads(threads)
+        if max_pairs is not None and max_pairs < 1:
+            raise UserError(f"--max-pairs {max_pairs}: need at least 1")
+        named: dict[str, tuple[str, str | None]] = {}
+        for name in matcher:
+            if name not in MATCHERS:
+                raise UserError(f"--matcher {name!r}: unknown; choose from {', '.join(MATCHERS)}")
+            named[name] = (name, None)
+        for label, spec in _pairs(checkpoint, "--checkpoint", "LABEL=KIND:CKPT", "geo=geoloftr:best.pt").items():
+            kind, _, path = spec.partition(":")
+            if kind not in ("loftr", "geoloftr") or not path:
+                raise UserError(f"--checkpoint {label}={spec}: expected LABEL=KIND:CKPT with KIND loftr or geoloftr")
+            named[label] = (kind, path)
+        run_sun_val(triplets, out_dir, named, relit=relit, max_pairs=max_pairs)
+        out.print((out_dir / "sun_val.md").read_text(), highlight=False, markup=False)
+        console.print(f"wrote {out_dir}/sun_val.json, sun_val.md and sun_val.png", highlight=False)
+
     @bench.command("render")
     @user_errors
     def render_cmd(

@@ -15,7 +15,9 @@ def register(app: typer.Typer) -> None:
     @app.command("make-triplets")
     @user_errors
     def make_triplets_cmd(
-        renders: Path = typer.Option(None, help="Renders folder (maps/, queries/) from `mars-mbl render dataset`."),
+        renders: list[Path] = typer.Option(None, help="Renders folder (maps/, queries/) from `mars-mbl render "
+                                                      "dataset`; repeat it for several sites (queries pair with "
+                                                      "maps of their own folder)."),
         out_path: Path = typer.Option(..., "--out", help="Triplets folder to write; with --inspect, the PNG file."),
         inspect: Path = typer.Option(None, help="Triplets folder: draw one triplet (query | window | depth with "
                                                 "ground-truth correspondences) to --out instead of making any."),
@@ -34,6 +36,9 @@ def register(app: typer.Typer) -> None:
                                              "Kubernetes indexed Job)."),
         val_fraction: float = typer.Option(0.02, help="Fraction in [0, 1) of queries (by id) held out for validation."),
         per_file: int = typer.Option(256, help="Triplets per NPZ part file (count)."),
+        maps_per_query: int = typer.Option(None, help="Pair each query with this many maps (count), spread evenly "
+                                                      "over the illumination changes (|dAZ| in 45 deg bins x map "
+                                                      "elevation). Default: every map the sun filter leaves."),
         relight: bool = typer.Option(False, "--relight", help="Make I_B the map window relit from the map's sun "
                                      "to the query's with the map's product DTM (what `localize --relight` "
                                      "feeds the matcher), not the map as rendered."),
@@ -41,20 +46,21 @@ def register(app: typer.Typer) -> None:
         """Make training triplets from rendered maps and queries, or draw one with --inspect."""
         from geoloftr.triplets import inspect_triplet, make_triplets  # torch loads only when used
 
-        if inspect is not None and renders is not None:
+        if inspect is not None and renders:
             raise UserError("give either --renders (make triplets) or --inspect (draw one), not both")
         if inspect is not None:
             info = inspect_triplet(inspect, index, out_path)
             out.print(f"wrote {info['out']}: triplet {index} ({info['query']} on {info['map']}, overlap "
                       f"{info['overlap']:.2f}), {info['matches_drawn']} ground-truth matches drawn", highlight=False)
             return
-        if renders is None:
+        if not renders:
             raise UserError("give --renders DATASET/ to make triplets, or --inspect TRIPLETS/ to draw one")
         width, height = parse_size(size, "--size", multiple=8)
         alt = parse_floats(altitude_range, 2, "--altitude-range")
         info = make_triplets(renders, out_path, size=(width, height), windows_per_query=windows_per_query,
                              min_overlap=min_overlap, sun_offsets=sun_offsets, altitude_range=alt, seed=seed,
-                             shard=shard, val_fraction=val_fraction, per_file=per_file, relight=relight)
+                             shard=shard, val_fraction=val_fraction, per_file=per_file, relight=relight,
+                             maps_per_query=maps_per_query)
         out.print(f"wrote {info['written']} triplets in {info['parts']} parts to {info['out']} (shard "
                   f"{info['shard']}, {info['pairs']} query-map pairs); the folder now holds "
                   f"{info['total_triplets']} triplets", highlight=False)
