@@ -412,7 +412,8 @@ def _run(cfg: TrainConfig, ckpt: dict | None, out: Path, d: _Dist, train_set, va
             dist.all_gather_object(rng, _rng_state(d.device))
         if not d.main:
             return
-        extra = {"metrics": metrics, "step": step}
+        # the size it trained at: localize resizes to it (the scale the model knows)
+        extra = {"metrics": metrics, "step": step, "input_size": list(train_set.dataset.meta.get("size", []))}
         if with_state:
             extra["train"] = {
                 "config": dataclasses.asdict(cfg), "step": step, "best_precision_3px": best,

@@ -325,6 +325,10 @@ def test_sun_val_scores_every_matcher_on_the_same_windows_by_sun_change(sun_trip
     for f in ("sun_val.json", "sun_val.md", "sun_val.png"):
         assert (tmp_path / f).stat().st_size > 0
     assert "P@3px by azimuth change" in (tmp_path / "sun_val.md").read_text()
+    # a rerun into the same folder keeps what it scored with the same weights on the same triplets
+    again = run_sun_val(sun_triplets / "plain", tmp_path, {"sift": ("sift", None)}, relit=sun_triplets / "relit",
+                        progress=False)
+    assert again["rows"] == res["rows"]
 
 
 def test_sun_val_refuses_triplets_without_suns_and_unmatched_relit_folders(sun_triplets, tmp_path):

@@ -13,7 +13,9 @@ keypoint lands that close to its window keypoint (matches without a true warp, e
 counted). Bins: |dAZ| (the azimuth change) to the nearest 45 deg, and the map's sun elevation.
 
 Writes OUT/sun_val.json (per triplet and matcher: matches, with ground truth, right at 1 / 3 px),
-OUT/sun_val.md (tables) and OUT/sun_val.png (precision at 3 px vs |dAZ| and vs map elevation).
+OUT/sun_val.md (tables) and OUT/sun_val.png (precision at 3 px vs |dAZ| and vs map elevation). A rerun
+into the same OUT keeps the rows of every matcher it already scored with the same weights on the same
+triplets, so adding a checkpoint to a table costs only that checkpoint.
 """
 
 from __future__ import annotations
@@ -106,14 +108,17 @@ def run_sun_val(triplets: str | os.PathLike, out: str | os.PathLike, matchers: d
         sets.append(("+relight", rds))
     built = {label: make_matcher(name, weights) for label, (name, weights) in matchers.items()}  # fail early
     idx = spread(list(range(len(plain))), max_pairs) if max_pairs else list(range(len(plain)))
-    rows = []
+    out = Path(out)
+    done = _earlier_rows(out / "sun_val.json", triplets, relit, len(idx), built)
+    rows = [r for rows_of in done.values() for r in rows_of]
+    todo = {k: m for k, m in built.items() if k not in done}
     with progress_bar(progress) as bar:
-        task = bar.add_task("pairs x matchers", total=len(idx) * len(built) * len(sets))
+        task = bar.add_task("pairs x matchers", total=len(idx) * len(todo) * len(sets))
         for suffix, ds in sets:
-            for i in idx:
+            for i in idx if todo else []:
                 arrays, e = ds.arrays(i), ds.entries[i]
                 d_az, map_el = _bins(e)
-                for label, m in built.items():
+                for label, m in todo.items():
                     rows.append({"matcher": label + suffix, "triplet": e["index"], "query": e["query"],
                                  "map": e["map"], "d_az_bin": d_az, "map_el": map_el,
                                  "d_el": e["sun_offset"]["el"], **score_pair(m, arrays)})
@@ -121,17 +126,33 @@ def run_sun_val(triplets: str | os.PathLike, out: str | os.PathLike, matchers: d
     by_az = summarize(rows, lambda r: r["d_az_bin"])
     by_el = summarize(rows, lambda r: r["map_el"])
     result = {"triplets": str(triplets), "relit": None if relit is None else str(relit),
-              "matchers": {k: {"name": n, "weights": getattr(built[k], "weights", None) or w}
-                           for k, (n, w) in matchers.items()},
+              "matchers": {k: {"name": n, "identity": built[k].identity()} for k, (n, _) in matchers.items()},
               "pairs": len(idx), "rows": rows,
               "by_d_az": {m: {str(b): v for b, v in bins.items()} for m, bins in by_az.items()},
               "by_map_el": {m: {str(b): v for b, v in bins.items()} for m, bins in by_el.items()}}
-    out = Path(out)
     write_json(out / "sun_val.json", result)
     with atomic_path(out / "sun_val.md") as tmp:
         Path(tmp).write_text(_markdown(result, by_az, by_el))
     _plot(out / "sun_val.png", by_az, by_el)
     return result
+
+
+def _earlier_rows(path: Path, triplets, relit, pairs: int, built: dict) -> dict[str, list[dict]]:
+    """Rows of an earlier run into the same folder, per matcher label, where they still hold."""
+    if not path.exists():
+        return {}
+    from martian_cli.fileio import read_json
+
+    old = read_json(path)
+    if (old.get("triplets"), old.get("relit"), old.get("pairs")) != (str(triplets), None if relit is None else str(relit), pairs):
+        return {}
+    keep = {k for k, m in built.items() if old.get("matchers", {}).get(k, {}).get("identity") == m.identity()}
+    out: dict[str, list[dict]] = {}
+    for r in old.get("rows", []):
+        base = r["matcher"].removesuffix("+relight")
+        if base in keep:
+            out.setdefault(base, []).append(r)
+    return out
 
 
 def _table(title: str, what: str, summary: dict, fmt) -> list[str]:

@@ -42,7 +42,8 @@ def shipped_checkpoint(kind: str) -> Path | None:
 
 
 def load_matcher_model(kind: str, path: Path):
-    """Our checkpoint (with its own config), or a public LoFTR / Geo-LoFTR release (the `full` config)."""
+    """Our checkpoint (with its own config), or a public LoFTR / Geo-LoFTR release (the `full` config);
+    returns the model and the long side it trained at (640 where the file does not say)."""
     import torch
 
     from geoloftr.checkpoints import FORMAT, load_model, load_weights, state_dict_from_file
@@ -54,10 +55,11 @@ def load_matcher_model(kind: str, path: Path):
     except Exception:  # not ours: state_dict_from_file below says what is wrong with the file
         ckpt = None
     if isinstance(ckpt, dict) and ckpt.get("format") == FORMAT:
-        return load_model(path, kind)
-    model = build_model(kind, get_config("full"))
+        size = (ckpt.get("extra") or {}).get("input_size") or [640]
+        return load_model(path, kind), int(max(size))
+    model = build_model(kind, get_config("full"), pretrained=False)
     load_weights(model, state_dict_from_file(path), allow_loftr_init=False)
-    return model.eval()
+    return model.eval(), 640
 
 
 class LoftrMatcher(Matcher):
@@ -73,7 +75,8 @@ class LoftrMatcher(Matcher):
             raise UserError(f"no shipped {kind} weights (geoloftr/weights/*.pt); pass --weights CHECKPOINT "
                             "or use --matcher sift")
         self.device = device or torch_device()
-        self.model = load_matcher_model(kind, path).to(self.device)
+        model, self.long_side = load_matcher_model(kind, path)
+        self.model = model.to(self.device)
         self.weights = str(path)
         self._sha = _sha256(path)
         self._torch = torch
