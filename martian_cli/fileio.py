@@ -111,3 +111,55 @@ def parse_shard(text: str | None) -> tuple[int, int]:
     if n < 1 or not 0 <= k < n:
         raise UserError(f"--shard {text!r}: need 0 <= K < N")
     return k, n
+
+
+def sidecar_of(path: str | os.PathLike) -> Path:
+    """The `<name>.json` beside `<name>.<ext>` (a render's or a map's metadata)."""
+    return Path(path).with_suffix(".json")
+
+
+def check_writable(path: str | os.PathLike, option: str, folder: bool = False) -> Path:
+    """Fail before any work when `path` (a file, or a folder when `folder`) cannot be written."""
+    from .errors import UserError
+
+    path = Path(path)
+    if path.is_dir() and not folder:
+        raise UserError(f"{option} {path}: is a folder; give a file name inside it")
+    if folder and path.exists() and not path.is_dir():
+        raise UserError(f"{option} {path}: is a file; give a folder")
+    base = path if folder else path.parent
+    base = base if str(base) else Path(".")
+    while not base.exists() and base != base.parent:
+        base = base.parent
+    if not base.is_dir():
+        raise UserError(f"{option} {path}: {base} is a file, not a folder; give another path")
+    if not os.access(base, os.W_OK | os.X_OK):
+        raise UserError(f"{option} {path}: cannot write in {base} (permission denied); give a writable folder")
+    return path
+
+
+def check_outputs(outputs: dict, inputs) -> None:
+    """Refuse output paths that would overwrite an input of the same command or an input's sidecar.
+
+    outputs: option label -> path (None: not written); inputs: paths (None skipped). Paths are compared
+    resolved, so `./a.tif`, `a.tif` and a symlink to it are the same file.
+    """
+    from .errors import UserError
+
+    protected: dict[Path, str] = {}
+    for p in inputs:
+        if p is None:
+            continue
+        p = Path(p)
+        protected.setdefault(sidecar_of(p).resolve(), f"the sidecar of the input {p}")
+        protected[p.resolve()] = f"the input {p}"
+    seen: dict[Path, str] = {}
+    for option, p in outputs.items():
+        if p is None:
+            continue
+        r = Path(p).resolve()
+        if r in protected:
+            raise UserError(f"{option} {p}: is {protected[r]}; writing there would overwrite it, give another path")
+        if r in seen:
+            raise UserError(f"{option} {p}: {seen[r]} writes there too; give two different paths")
+        seen[r] = option

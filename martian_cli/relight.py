@@ -41,7 +41,7 @@ from scipy import fft as sp_fft
 from scipy import ndimage
 
 from .errors import UserError
-from .fileio import read_json
+from .fileio import check_outputs, check_writable, read_json
 from .frames import sun_direction
 from .geotiff import read_geotiff, read_grid, write_geotiff
 from .shading import MODELS, cast_shadows, hillshade
@@ -484,6 +484,9 @@ def relight_geotiff(map_path: str | os.PathLike, dtm_path: str | os.PathLike, ou
     conf_path = Path(confidence_path) if confidence_path else out_path.with_name(out_path.stem + "_confidence.tif")
     if conf_path.resolve() == out_path.resolve():
         raise UserError(f"the confidence raster would overwrite the relit map at {out_path}; give another path")
+    check_outputs({"--out": out_path, "--confidence": conf_path}, [map_path, dtm_path])
+    check_writable(out_path, "--out")
+    check_writable(conf_path, "--confidence")
     grid = read_grid(map_path)
     dtm_grid = read_grid(dtm_path)
     if not dtm_grid.crs.same_as(grid.crs):

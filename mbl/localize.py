@@ -28,7 +28,7 @@ import numpy as np
 
 from geoloftr.preprocess import declared_bits, image_bits, resize_image, to_uint8, window_depth
 from martian_cli.errors import UserError
-from martian_cli.fileio import atomic_path, read_json, write_json
+from martian_cli.fileio import atomic_path, check_outputs, check_writable, read_json, write_json
 from martian_cli.frames import Grid, PinholeCamera, camera_from_dict
 from martian_cli.geotiff import Raster, read_dtype, read_geotiff, read_grid
 from martian_cli.progress import progress_bar
@@ -250,7 +250,10 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
     if min(image.shape) < cfg.min_query_px:
         raise UserError(f"the query is {image.shape[1]}x{image.shape[0]} px; it needs at least "
                         f"{cfg.min_query_px} px on each side")
+    if yaw_prior_deg is not None and not math.isfinite(yaw_prior_deg):
+        raise UserError(f"--yaw-prior {yaw_prior_deg}: must be a finite heading in degrees (clockwise from north)")
     map_path = Path(map_path)
+    _check_outputs(out, viz, query_path, map_path, dtm, camera)
     grid = read_grid(map_path)
     if prior is not None and len(prior) not in (2, 3):
         raise UserError(f"prior {prior}: expected X,Y or X,Y,Z in map-CRS metres")
@@ -370,6 +373,17 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
     return finish(None, center_world=[float(v) for v in pnp.center_world],
                   R_world_from_cam=[[float(v) for v in row] for row in pnp.R_world_from_cam],
                   lat=float(lat), lon=float(lon), reprojection_rms_px=round(pnp.rms_px, 4), **fields)
+
+
+def _check_outputs(out, viz, query_path, map_path: Path, dtm, camera) -> None:
+    """--out and --viz must be writable and must not overwrite an input (or an input's sidecar)."""
+    if out is not None:
+        check_writable(out, "--out")
+    if viz is not None:
+        check_writable(viz, "--viz")
+    cam_path = camera if isinstance(camera, (str, os.PathLike)) else None
+    check_outputs({"--out": out, "--viz": viz},
+                  [query_path, map_path, map_path.with_name(f"{map_path.stem}_depth.tif"), dtm, cam_path])
 
 
 def _counts(total: int) -> dict:

@@ -302,3 +302,69 @@ def test_python_api_is_exported():
 
     assert callable(mbl.localize) and Path(mbl.__file__).parent.name == "mbl"
     assert LocalizeConfig().window_width_px == 1024 and LocalizeConfig().min_matches == 100
+
+
+# ------------------------------------------------------------------------ outputs vs inputs (issue 14)
+
+
+@pytest.fixture
+def own_scene(scene, tmp_path):
+    """Copies of the map (with a sidecar), DTM and query (with its sidecar): a test may try to overwrite them."""
+    import shutil
+
+    for name, src in (("map.tif", scene.map), ("dtm.tif", scene.dtm), ("q.png", scene.query),
+                      ("q.json", scene.folder / "q.json")):
+        shutil.copy(src, tmp_path / name)
+    write_json(tmp_path / "map.json", {"note": "the map's sidecar"})
+    return tmp_path
+
+
+@pytest.mark.parametrize("target", ["map.tif", "map.json", "q.json", "q.png", "dtm.tif"])
+def test_out_that_is_an_input_or_its_sidecar_is_refused(scene, own_scene, target):
+    d = own_scene
+    before = (d / target).read_bytes()
+    res = runner.invoke(app, ["localize", str(d / "q.png"), "--map", str(d / "map.tif"), "--dtm", str(d / "dtm.tif"),
+                              "--prior", scene.prior, "--search-size", "60", "--matcher", "sift",
+                              "--out", str(d / target)])
+    assert res.exit_code == 2, res.output
+    message = res.output.strip()
+    assert "\n" not in message and "--out" in message and "overwrite" in message, message
+    assert (d / target).read_bytes() == before
+
+
+def test_viz_that_is_the_out_or_an_input_is_refused(scene, own_scene):
+    d = own_scene
+    base = ["localize", str(d / "q.png"), "--map", str(d / "map.tif"), "--dtm", str(d / "dtm.tif")]
+    res = runner.invoke(app, [*base, "--viz", str(d / "q.png")])
+    assert res.exit_code == 2 and "--viz" in res.output and "overwrite" in res.output, res.output
+    res = runner.invoke(app, [*base, "--out", str(d / "a.json"), "--viz", str(d / "a.json")])
+    assert res.exit_code == 2 and "different paths" in res.output, res.output
+    assert not (d / "a.json").exists()
+
+
+@pytest.mark.parametrize("case", ["out folder", "out under a file", "viz folder", "read-only"])
+def test_unwritable_out_or_viz_fails_before_the_work(scene, tmp_path, monkeypatch, case):
+    (tmp_path / "afile").write_text("x")
+    (tmp_path / "ro").mkdir()
+    opts = {"out folder": ["--out", str(tmp_path)],
+            "out under a file": ["--out", str(tmp_path / "afile" / "pose.json")],
+            "viz folder": ["--viz", str(tmp_path)],
+            "read-only": ["--out", str(tmp_path / "ro" / "pose.json")]}[case]
+    if case == "read-only":  # root ignores permission bits: stand in for a read-only folder
+        real = os.access
+        monkeypatch.setattr(os, "access", lambda p, mode, **k: Path(p) != tmp_path / "ro" and real(p, mode, **k))
+    import sys
+
+    monkeypatch.setattr(sys.modules["mbl.localize"], "make_matcher", lambda *a, **k: pytest.fail("the work started before the check"))
+    res = runner.invoke(app, ["localize", str(scene.query), "--map", str(scene.map), "--dtm", str(scene.dtm), *opts])
+    assert res.exit_code == 2, res.output
+    message = res.output.strip()
+    assert "\n" not in message and opts[0] in message, message
+    assert not (tmp_path / "ro" / "pose.json").exists()
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "-inf"])
+def test_non_finite_yaw_prior_is_refused(scene, value):
+    res = runner.invoke(app, ["localize", str(scene.query), "--map", str(scene.map), "--dtm", str(scene.dtm),
+                              "--yaw-prior", value])
+    assert res.exit_code == 2 and "--yaw-prior" in res.output and "finite" in res.output, res.output

@@ -296,3 +296,35 @@ def test_cli_bad_input_exits_2_with_one_line_and_writes_nothing(files, case_name
     assert message in text and len(text.strip().splitlines()) == 1, text
     assert "Traceback" not in text
     assert not out.exists() and not (files / "relit_confidence.tif").exists()
+
+
+# ------------------------------------------------------------------------ outputs vs inputs (issue 14)
+
+@pytest.mark.parametrize("target, confidence", [("map.tif", None), ("dtm.tif", None), ("map.json", None),
+                                                ("relit.tif", "dtm.tif"), ("relit.tif", "map.tif")])
+def test_cli_refuses_an_output_that_is_an_input_or_its_sidecar(files, target, confidence):
+    (files / "map.json").write_text(json.dumps({"sun": {"elevation_deg": 20.0, "azimuth_deg": 45.0}}))
+    before = {p.name: p.read_bytes() for p in files.iterdir() if p.is_file()}
+    extra = [] if confidence is None else ["--confidence", files / confidence]
+    out = files / target if target.endswith(".tif") else files / "map.tif"
+    if target == "map.json":  # the sidecar of a .json --out is itself: give it as the confidence
+        extra, out = ["--confidence", files / "map.json"], files / "relit.tif"
+    code, text = run([files / "map.tif", "--dtm", files / "dtm.tif", "--map-sun", "20,45", "--query-sun", "40,225",
+                      "--out", out, *extra])
+    assert code == 2, text
+    assert "overwrite" in text and len(text.strip().splitlines()) == 1 and "Traceback" not in text, text
+    after = {p.name: p.read_bytes() for p in files.iterdir() if p.is_file()}
+    assert after == before
+
+
+@pytest.mark.parametrize("case", ["out is a folder", "folder is a file"])
+def test_cli_unwritable_out_fails_before_the_work(files, monkeypatch, case):
+    (files / "afile").write_text("x")
+    out = files if case == "out is a folder" else files / "afile" / "relit.tif"
+    monkeypatch.setattr(relight_mod, "relight", lambda *a, **k: pytest.fail("the work started before the check"))
+    code, text = run([files / "map.tif", "--dtm", files / "dtm.tif", "--map-sun", "20,45", "--query-sun", "40,225",
+                      "--out", out if case != "out is a folder" else files / "sub.tif", *(
+                          ["--confidence", files] if case == "out is a folder" else [])])
+    assert code == 2, text
+    assert len(text.strip().splitlines()) == 1 and "Traceback" not in text, text
+    assert not (files / "sub.tif").exists()
