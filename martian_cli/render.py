@@ -61,8 +61,21 @@ class Sun:
 
 
 def check_elevation(el: float) -> None:
-    if not 0.0 <= el <= 90.0:
-        raise UserError(f"sun elevation {el} deg is outside 0..90 deg")
+    """One rule for every sun that lights a map or a view (render, dataset, relight): 0 < el <= 90."""
+    if not 0.0 < el <= 90.0:
+        raise UserError(f"sun elevation {el} deg is outside 0..90 deg: elevation must be > 0 (a sun at or below "
+                        "the horizon cannot light a map) and at most 90")
+
+
+TILE_PX_RANGE = (64, 8192)
+
+
+def check_tile(tile_px: int, option: str = "--tile") -> int:
+    """A map tile size in pixels within TILE_PX_RANGE."""
+    lo, hi = TILE_PX_RANGE
+    if not isinstance(tile_px, (int, np.integer)) or not lo <= tile_px <= hi:
+        raise UserError(f"{option} {tile_px}: map tiles must be {lo}..{hi} px (default 1024)")
+    return tile_px
 
 
 def make_sun(site: Site | None = None, el: float | None = None, az: float | None = None,
@@ -81,7 +94,7 @@ def make_sun(site: Site | None = None, el: float | None = None, az: float | None
             raise UserError("a sun from a time needs the site's latitude/longitude: pass a site")
         lat, lon = site.center_latlon
         pos = sun_for(lat, lon, utc=utc, date=date, lmst=lmst)
-        if pos.elevation_deg < 0.0:
+        if pos.elevation_deg <= 0.0:
             raise UserError(f"the sun is below the horizon then (elevation {pos.elevation_deg:.1f} deg at "
                             f"LMST {format_hms(pos.lmst_hours)}); pick a daytime LMST")
         when = {"utc": pos.utc.isoformat().replace("+00:00", "Z"), "lmst": format_hms(pos.lmst_hours),
@@ -91,6 +104,8 @@ def make_sun(site: Site | None = None, el: float | None = None, az: float | None
     if el is None or az is None:
         raise UserError("give the sun as --el and --az (degrees), or as --utc, or as --date with --lmst")
     check_elevation(el)
+    if not math.isfinite(az):
+        raise UserError(f"sun azimuth {az} deg: must be a finite number of degrees")
     if az_convention == "martian":
         az = paper_to_compass_az(az)
     return Sun(float(el), float(az) % 360.0)
@@ -313,6 +328,7 @@ class SiteRenderer:
 
     def render_map(self, sun: Sun, grid: Grid, tile_px: int = 1024, progress=None) -> dict:
         """Orthographic nadir map on `grid`, in tiles. Returns radiance, truth depth, product depth."""
+        check_tile(tile_px, "tile_px")
         spacing = mesh_spacing(self.surface.grid.res, grid.res)
         while tile_px > 64 and self._vertices((0, 0, tile_px * grid.res, tile_px * grid.res), spacing) > self.max_vertices:
             tile_px //= 2
@@ -555,6 +571,7 @@ def render(out: str | os.PathLike = "mars-mbl-out", site: str | os.PathLike | No
     grid = pose = None
     if map_request is not None:
         check_name(map_request.name, "map name")
+        check_tile(map_request.tile_px)
         grid = r.map_grid(map_request.region, map_request.res)
     if observation is not None:
         check_name(observation.id, "observation id")

@@ -378,3 +378,70 @@ def test_vertex_budget_coarsens_the_mesh(tiny_site):
     assert small["mesh_spacing_m"] > fine["mesh_spacing_m"]
     ok = np.isfinite(small["depth"]) & np.isfinite(fine["depth"])
     assert ok.mean() > 0.9 and np.median(np.abs(small["depth"] - fine["depth"])[ok]) < 0.2
+
+
+# ------------------------------------------------------------------- bad input found by probing (issue 14)
+
+@pytest.fixture
+def no_blender(monkeypatch):
+    """Rendering must not start: the checks come first."""
+    from martian_cli import render as render_mod
+
+    def started(self):
+        raise AssertionError("the render started before the checks")
+
+    monkeypatch.setattr(render_mod.SiteRenderer, "start", started)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--tile", -5], "--tile -5: map tiles must be 64..8192 px"),
+    (["--tile", 0], "--tile 0: map tiles must be 64..8192 px"),
+    (["--tile", 7], "--tile 7: map tiles must be 64..8192 px"),
+    (["--tile", 100000], "--tile 100000"),
+    (["--el", 0], "elevation must be > 0"),
+    (["--el", "nan"], "elevation must be > 0"),
+    (["--az", "inf"], "finite"),
+])
+def test_tile_and_sun_are_range_checked(cli, tiny_site, tmp_path, no_blender, args, message):
+    base = {"--el": 10, "--az": 0}
+    for k, v in zip(args[::2], args[1::2], strict=True):
+        base[k] = v
+    res = cli(*[x for kv in base.items() for x in kv], "--site", tiny_site.folder, "--out", tmp_path / "out")
+    assert res.exit_code == 2, res.output
+    assert message in res.output and len(res.output.strip().splitlines()) == 1, res.output
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_sun_on_the_horizon_is_refused_for_dataset_maps_too():
+    with pytest.raises(UserError, match="elevation must be > 0"):
+        dataset_config(map_sun_el_deg=(0.0, 30.0))
+
+
+@pytest.mark.parametrize("case", ["out is a file", "out under a file", "read-only"])
+def test_unwritable_out_fails_before_the_render(cli, tiny_site, tmp_path, no_blender, monkeypatch, case):
+    import os
+
+    (tmp_path / "afile").write_text("x")
+    (tmp_path / "ro").mkdir()
+    out = {"out is a file": tmp_path / "afile", "out under a file": tmp_path / "afile" / "out",
+           "read-only": tmp_path / "ro" / "out"}[case]
+    if case == "read-only":  # root ignores permission bits: stand in for a read-only folder
+        real = os.access
+        monkeypatch.setattr(os, "access", lambda p, mode, **k: str(p) != str(tmp_path / "ro") and real(p, mode, **k))
+    for args in (["--el", 10, "--az", 0, "--site", tiny_site.folder], ["dataset", "--site", tiny_site.folder]):
+        res = cli(*args, "--out", out)
+        assert res.exit_code == 2, res.output
+        assert "--out" in res.output and len(res.output.strip().splitlines()) == 1, res.output
+    assert (tmp_path / "afile").read_text() == "x" and list((tmp_path / "ro").iterdir()) == []
+
+
+def test_an_interrupted_single_render_does_not_promise_a_resume(cli, tiny_site, tmp_path, monkeypatch):
+    import mbl.commands.render as cmd
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cmd, "render", interrupted)
+    res = cli("--el", 10, "--az", 0, "--site", tiny_site.folder, "--out", tmp_path / "out")
+    assert res.exit_code == 130
+    assert "resume" not in res.output.replace("`render dataset` resumes", "") and "starts over" in res.output

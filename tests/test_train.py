@@ -301,3 +301,34 @@ def test_bench_val_bad_input(triplets, tmp_path):
                                    "--out", str(tmp_path / "val")])
     assert res.exit_code == 2 and "expected NAME=CHECKPOINT" in res.output
     assert not (tmp_path / "val").exists()
+
+
+# ------------------------------------------------------------------------- notices (issue 14)
+
+
+def test_resume_on_a_folder_without_a_run_is_refused(tmp_path):
+    (tmp_path / "empty").mkdir()
+    res = _cli(["--triplets", str(tmp_path), "--out", str(tmp_path / "empty"), "--resume"])
+    assert res.exit_code == 2 and "no run to resume" in res.output and "--resume" in res.output, res.output
+    assert len(res.output.strip().splitlines()) == 1 and list((tmp_path / "empty").iterdir()) == []
+
+
+@pytest.mark.parametrize("checkpointed", [True, False])
+def test_ctrl_c_says_how_to_continue(tmp_path, monkeypatch, checkpointed):
+    import geoloftr.train as train_mod
+
+    run = tmp_path / "run"
+
+    def interrupted(cfg):
+        if checkpointed:
+            run.mkdir()
+            (run / "last.pt").write_bytes(b"x")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train_mod, "train", interrupted)
+    res = _cli(["--triplets", str(tmp_path), "--out", str(run)])
+    assert res.exit_code == 130, res.output
+    if checkpointed:
+        assert "plus --resume" in res.output, res.output
+    else:
+        assert "--resume" not in res.output and "start again" in res.output, res.output

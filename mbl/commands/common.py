@@ -20,8 +20,15 @@ def fail(message: str) -> "typer.Exit":
     return typer.Exit(2)
 
 
-def user_errors(fn):
-    """Turn `UserError` into a one-line message and exit 2, with no traceback."""
+RESUMES = "interrupted; rerun the same command to resume"
+
+
+def user_errors(fn=None, *, interrupted: str = RESUMES):
+    """Turn `UserError` into a one-line message and exit 2, with no traceback; on Ctrl-C print
+    `interrupted` (what a rerun does for this command) and exit 130. Use bare or as
+    `@user_errors(interrupted="...")`."""
+    if fn is None:
+        return functools.partial(user_errors, interrupted=interrupted)
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
@@ -30,7 +37,7 @@ def user_errors(fn):
         except UserError as exc:
             raise fail(str(exc)) from None
         except KeyboardInterrupt:
-            console.print("interrupted; rerun the same command to resume")
+            console.print(interrupted, highlight=False, soft_wrap=True)
             sys.exit(130)
 
     return wrapper

@@ -10,6 +10,7 @@ import typer
 from martian_cli.blender import RenderSettings
 from martian_cli.dataset import dataset_config, render_dataset
 from martian_cli.errors import UserError
+from martian_cli.fileio import check_writable
 from martian_cli.frames import PinholeCamera, camera_from_dict
 from martian_cli.render import MapRequest, ObservationRequest, render
 
@@ -64,7 +65,8 @@ def register(app: typer.Typer) -> None:
                              no_args_is_help=False)
 
     @render_app.callback(invoke_without_command=True)
-    @user_errors
+    @user_errors(interrupted="interrupted; no unfinished file was kept: rerun the same command to render again "
+                             "(a single render starts over; `render dataset` resumes)")
     def render_cmd(
         ctx: typer.Context,
         el: float = typer.Option(None, "--el", help="Sun elevation above the horizon, degrees (0..90)."),
@@ -109,6 +111,7 @@ def register(app: typer.Typer) -> None:
             x, y = parse_floats(xy, 2, "--xy") or (None, None)
             obs_req = ObservationRequest(obs_id, x, y, alt, yaw, pitch, roll, _camera(camera, size, focal, sensor))
         sun = {"el": el, "az": az, "az_convention": az_convention, "utc": utc, "date": date, "lmst": lmst}
+        check_writable(out_dir, "--out", folder=True)
         written = render(out_dir, site, sun, settings, map_req, obs_req, bits)
         for p in written:
             out.print(str(p), highlight=False, soft_wrap=True)
@@ -148,6 +151,7 @@ def register(app: typer.Typer) -> None:
             map_sun_el_deg=_list(map_el, "--map-el"), map_sun_az_deg=_list(map_az, "--map-az"),
             map_res_m=res, map_region=parse_floats(region, 4, "--region"), az_convention=az_convention,
             engine=engine, device=device, samples=samples, denoise=denoise, bits=bits)
+        check_writable(out_dir, "--out", folder=True)
         summary = render_dataset(out_dir, cfg, shard)
         out.print(f"shard {summary['shard'][0]}/{summary['shard'][1]}: rendered {summary['rendered']}, "
                   f"already done {summary['skipped']}; the folder has {summary['complete']} of "

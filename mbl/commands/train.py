@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import typer
 
-from .common import out, user_errors
+from martian_cli.errors import UserError
+
+from .common import console, out, user_errors
 
 
 def register(app: typer.Typer) -> None:
@@ -37,12 +40,26 @@ def register(app: typer.Typer) -> None:
         torchrun --nproc_per_node=N -m mbl.cli train ..."""
         from geoloftr.train import TrainConfig, train
 
-        result = train(TrainConfig(
+        last = out_dir / "last.pt"
+        if resume and not last.exists():
+            raise UserError(f"--resume: {out_dir} holds no run to resume (no last.pt); drop --resume to start a "
+                            "new run there")
+        cfg = TrainConfig(
             triplets=str(triplets), out=str(out_dir), model=model, config=config,
             init=None if init is None else str(init), steps=steps, batch=batch, lr=lr, warmup=warmup,
             decay=decay, val_every=val_every, ckpt_every=ckpt_every, val_fraction=val_fraction,
             val_max=val_max, augment=augment, seed=seed, workers=workers, resume=resume, stop_at=stop_at,
-        ))
+        )
+        try:
+            result = train(cfg)
+        except KeyboardInterrupt:  # a rerun without --resume is refused once last.pt exists: say so
+            if last.exists():
+                console.print(f"interrupted; continue from the last checkpoint ({last}) with the same command "
+                              "plus --resume", highlight=False, soft_wrap=True)
+            else:
+                console.print("interrupted before the first checkpoint; rerun the same command to start again",
+                              highlight=False, soft_wrap=True)
+            sys.exit(130)
         if result["rank"] != 0:  # under torchrun only rank 0 reports
             return
         state = "stopped" if result["stopped"] else "finished"
