@@ -97,13 +97,34 @@ def parse_shard(text: str | None) -> tuple[int, int]:
         return 0, 1
     if text == "auto":
         env = os.environ
+
+        def number(name: str, default: str | None = None) -> int:
+            value = env.get(name, default)
+            try:
+                return int(value)
+            except (TypeError, ValueError):
+                raise UserError(f"--shard auto: {name}={value!r} is not an integer; fix it or pass --shard K/N") from None
+
         if "SLURM_ARRAY_TASK_ID" in env:
-            k = int(env["SLURM_ARRAY_TASK_ID"]) - int(env.get("SLURM_ARRAY_TASK_MIN", "0"))
-            n = int(env.get("SLURM_ARRAY_TASK_COUNT", "1"))
-            return k, n
-        if "JOB_COMPLETION_INDEX" in env:
-            return int(env["JOB_COMPLETION_INDEX"]), int(env.get("MARS_MBL_SHARDS", env.get("JOB_COMPLETIONS", "1")))
-        raise UserError("--shard auto found neither SLURM_ARRAY_TASK_ID nor JOB_COMPLETION_INDEX; pass --shard K/N")
+            k = number("SLURM_ARRAY_TASK_ID") - number("SLURM_ARRAY_TASK_MIN", "0")
+            count = "SLURM_ARRAY_TASK_COUNT"
+            index = "SLURM_ARRAY_TASK_ID - SLURM_ARRAY_TASK_MIN"
+        elif "JOB_COMPLETION_INDEX" in env:
+            k = number("JOB_COMPLETION_INDEX")
+            count = next((c for c in ("MARS_MBL_SHARDS", "JOB_COMPLETIONS") if c in env), "MARS_MBL_SHARDS")
+            index = "JOB_COMPLETION_INDEX"
+        else:
+            raise UserError("--shard auto found neither SLURM_ARRAY_TASK_ID nor JOB_COMPLETION_INDEX; pass --shard K/N")
+        if count not in env:
+            if k == 0:
+                return 0, 1
+            raise UserError(f"--shard auto: {index} is {k} but {count} (the number of shards) is not set; set it, "
+                            "or pass --shard K/N")
+        n = number(count)
+        if n < 1 or not 0 <= k < n:
+            raise UserError(f"--shard auto: {index} is {k} and {count} is {n}: need 0 <= index < count; fix the "
+                            "job's array, or pass --shard K/N")
+        return k, n
     try:
         k, n = (int(v) for v in text.split("/"))
     except ValueError:

@@ -445,3 +445,42 @@ def test_an_interrupted_single_render_does_not_promise_a_resume(cli, tiny_site, 
     res = cli("--el", 10, "--az", 0, "--site", tiny_site.folder, "--out", tmp_path / "out")
     assert res.exit_code == 130
     assert "resume" not in res.output.replace("`render dataset` resumes", "") and "starts over" in res.output
+
+
+SHARD_ENVS = ("SLURM_ARRAY_TASK_ID", "SLURM_ARRAY_TASK_MIN", "SLURM_ARRAY_TASK_COUNT", "JOB_COMPLETION_INDEX",
+              "JOB_COMPLETIONS", "MARS_MBL_SHARDS")
+
+
+@pytest.mark.parametrize("env, expected", [
+    ({"SLURM_ARRAY_TASK_ID": "3", "SLURM_ARRAY_TASK_COUNT": "4"}, (3, 4)),
+    ({"SLURM_ARRAY_TASK_ID": "12", "SLURM_ARRAY_TASK_MIN": "10", "SLURM_ARRAY_TASK_COUNT": "4"}, (2, 4)),
+    ({"JOB_COMPLETION_INDEX": "2", "JOB_COMPLETIONS": "5"}, (2, 5)),
+    ({"JOB_COMPLETION_INDEX": "2", "MARS_MBL_SHARDS": "3", "JOB_COMPLETIONS": "9"}, (2, 3)),
+    ({"JOB_COMPLETION_INDEX": "0"}, (0, 1)),
+    ({"JOB_COMPLETION_INDEX": "7"}, "MARS_MBL_SHARDS (the number of shards) is not set"),
+    ({"SLURM_ARRAY_TASK_ID": "5", "SLURM_ARRAY_TASK_COUNT": "2"}, "is 5 and SLURM_ARRAY_TASK_COUNT is 2"),
+    ({"SLURM_ARRAY_TASK_ID": "x"}, "SLURM_ARRAY_TASK_ID='x' is not an integer"),
+    ({"JOB_COMPLETION_INDEX": "1", "JOB_COMPLETIONS": "two"}, "JOB_COMPLETIONS='two' is not an integer"),
+    ({"JOB_COMPLETION_INDEX": "-1", "JOB_COMPLETIONS": "2"}, "need 0 <= index < count"),
+])
+def test_shard_auto_is_range_checked(monkeypatch, env, expected):
+    from martian_cli.fileio import parse_shard
+
+    for name in SHARD_ENVS:
+        monkeypatch.delenv(name, raising=False)
+    for name, value in env.items():
+        monkeypatch.setenv(name, value)
+    if isinstance(expected, tuple):
+        assert parse_shard("auto") == expected
+    else:
+        with pytest.raises(UserError, match=expected.replace("(", r"\(").replace(")", r"\)")):
+            parse_shard("auto")
+
+
+def test_render_dataset_refuses_an_out_of_range_auto_shard(cli, dataset_cfg, tmp_path, monkeypatch, no_blender):
+    for name in SHARD_ENVS:
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("JOB_COMPLETION_INDEX", "7")
+    res = cli("dataset", "--config", dataset_cfg, "--out", tmp_path / "ds", "--shard", "auto")
+    assert res.exit_code == 2 and "--shard auto" in res.output, res.output
+    assert len(res.output.strip().splitlines()) == 1 and not (tmp_path / "ds").exists()

@@ -412,3 +412,17 @@ def test_an_interrupted_first_run_resumes(renders, tmp_path):
     (out / "parts" / ".part-000000.npz.tmp").write_bytes(b"half")
     res = run_cli("--renders", renders, "--out", out, *BASE)
     assert res.exit_code == 0, res.output
+
+
+@pytest.mark.parametrize("env", [{"JOB_COMPLETION_INDEX": "7"},
+                                 {"SLURM_ARRAY_TASK_ID": "5", "SLURM_ARRAY_TASK_COUNT": "2"},
+                                 {"SLURM_ARRAY_TASK_ID": "five"}])
+def test_shard_auto_out_of_range_is_refused(tmp_path, monkeypatch, env):
+    for name in ("SLURM_ARRAY_TASK_ID", "SLURM_ARRAY_TASK_MIN", "SLURM_ARRAY_TASK_COUNT", "JOB_COMPLETION_INDEX",
+                 "JOB_COMPLETIONS", "MARS_MBL_SHARDS"):
+        monkeypatch.delenv(name, raising=False)
+    for name, value in env.items():
+        monkeypatch.setenv(name, value)
+    res = run_cli("--renders", tmp_path, "--out", tmp_path / "t", "--shard", "auto")
+    assert res.exit_code == 2 and "--shard auto" in res.output, res.output
+    assert len(res.output.strip().splitlines()) == 1 and not (tmp_path / "t").exists()
