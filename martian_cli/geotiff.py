@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import os
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -200,7 +201,12 @@ def read_geotiff(path: str | os.PathLike, window: tuple[int, int, int, int] | No
         c0, r0, w, h = (int(v) for v in window)
         if w <= 0 or h <= 0 or c0 < 0 or r0 < 0 or c0 + w > grid.width or r0 + h > grid.height:
             raise UserError(f"{path}: window {window} lies outside the {grid.width}x{grid.height} raster")
-        data = _read_window(tif, page, c0, r0, w, h)
+        try:
+            data = _read_window(tif, page, c0, r0, w, h)
+        except (zlib.error, ValueError, OSError, EOFError, RuntimeError, tifffile.TiffFileError) as exc:
+            # a truncated file (short read, mmap past the end) or a damaged compressed tile
+            raise UserError(f"{path}: corrupt or truncated GeoTIFF ({type(exc).__name__}: {exc}); re-create or "
+                            "re-download the file") from None
         nodata = page.tags[TAG_GDAL_NODATA].value if TAG_GDAL_NODATA in page.tags else None
     if data.ndim == 3:  # multi-sample: keep the first band
         data = data[..., 0]

@@ -11,14 +11,18 @@ Files are written atomically: an interrupted run leaves no half entry.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
+import zipfile
+import zlib
 from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
 
+from martian_cli.errors import UserError
 from martian_cli.fileio import atomic_path, write_json
 from martian_cli.frames import Grid
 from martian_cli.geotiff import read_geotiff, write_geotiff
@@ -55,6 +59,22 @@ def relit_key(map_path: str | os.PathLike, elevation: Elevation, map_sun, query_
     return {"map": _file_stamp(map_path), "elevation": _elevation_stamp(elevation, with_z_top=kind == "depth"),
             "map_sun": [float(v) for v in map_sun], "query_sun": [float(v) for v in query_sun],
             "area_px": [int(v) for v in area_px], "relight": config}
+
+
+def _drop(path: Path) -> None:
+    with contextlib.suppress(OSError):
+        path.unlink()
+
+
+def _load_entry(path: Path) -> Features | None:
+    """A window's features, or None (and the file removed) when the entry is damaged: truncated by a full
+    disk or a partial copy, not a zip, or missing arrays; `put` then writes it again."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error):
+        _drop(path)
+        return None
 
 
 class FeatureCache:
@@ -97,11 +117,11 @@ class FeatureCache:
         if self.folder is not None:
             p = self._path(ns, window)
             if p.exists():
-                with np.load(p, allow_pickle=False) as z:
-                    feats = {k: z[k] for k in z.files}
-                self._remember((ns, window.box), feats)
-                self.hits += 1
-                return feats
+                feats = _load_entry(p)
+                if feats is not None:
+                    self._remember((ns, window.box), feats)
+                    self.hits += 1
+                    return feats
         self.misses += 1
         return None
 
@@ -111,8 +131,13 @@ class FeatureCache:
         mem = self._recall(("relit", h))
         if mem is not None:
             return mem["image"]
-        if self.folder is not None and (self.folder / "relit" / f"{h}.tif").exists():
-            image = read_geotiff(self.folder / "relit" / f"{h}.tif").data
+        p = None if self.folder is None else self.folder / "relit" / f"{h}.tif"
+        if p is not None and p.exists():
+            try:
+                image = read_geotiff(p).data
+            except UserError:  # a damaged entry (an interrupted copy, a full disk): a miss, rewritten by put_relit
+                _drop(p)
+                return None
             self._remember(("relit", h), {"image": image})
             return image
         return None

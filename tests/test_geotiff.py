@@ -91,3 +91,32 @@ def test_model_transformation_only_file_reads(tmp_path):
     tifffile.imwrite(path, np.ones((4, 4), np.uint8), extratags=[(TAG_TRANSFORM, "d", 16, rotated, True)])
     with pytest.raises(UserError, match="rotated"):
         read_grid(path)
+
+
+# ------------------------------------------------------------------- corrupt files (issue 14)
+
+def _damaged(tmp_path, shape, kind):
+    """A GeoTIFF (tiled+deflate when large, else striped) truncated or with bytes flipped in its data."""
+    rng = np.random.default_rng(1)
+    path = tmp_path / f"{kind}.tif"
+    write_geotiff(path, rng.random(shape).astype(np.float32), Grid(0.0, 0.0, 1.0, shape[1], shape[0], MarsCRS()))
+    raw = bytearray(path.read_bytes())
+    if kind == "truncated":
+        raw = raw[:len(raw) // 2]
+    else:
+        for i in range(len(raw) // 3, len(raw) // 3 + 2000, 7):
+            raw[i] ^= 0xFF
+    path.write_bytes(bytes(raw))
+    return path
+
+
+@pytest.mark.parametrize("shape, kind, window", [
+    ((1100, 1100), "truncated", None), ((1100, 1100), "flipped", None),
+    ((1100, 1100), "truncated", (0, 900, 600, 200)),
+    ((300, 300), "truncated", None), ((300, 300), "truncated", (10, 10, 100, 100)),
+])
+def test_a_corrupt_or_truncated_geotiff_is_a_user_error_naming_the_file(tmp_path, shape, kind, window):
+    path = _damaged(tmp_path, shape, kind)
+    with pytest.raises(UserError, match="corrupt or truncated GeoTIFF") as err:
+        read_geotiff(path, window)
+    assert str(path) in str(err.value) and "\n" not in str(err.value)

@@ -368,3 +368,54 @@ def test_non_finite_yaw_prior_is_refused(scene, value):
     res = runner.invoke(app, ["localize", str(scene.query), "--map", str(scene.map), "--dtm", str(scene.dtm),
                               "--yaw-prior", value])
     assert res.exit_code == 2 and "--yaw-prior" in res.output and "finite" in res.output, res.output
+
+
+@pytest.mark.parametrize("damaged", ["m.tif", "m_depth.tif"])
+def test_a_truncated_map_or_depth_is_one_line_naming_the_file(scene, tmp_path, damaged):
+    ortho = scene.site.ortho()
+    z_top = float(np.ceil(np.nanmax(scene.site.dtm().data) + 1.0))
+    write_geotiff(tmp_path / "m.tif", ortho.data, ortho.grid)
+    write_geotiff(tmp_path / "m_depth.tif", z_top - resample_to(scene.site.dtm(), ortho.grid), ortho.grid)
+    write_json(tmp_path / "m.json", {"z_top": z_top})
+    raw = (tmp_path / damaged).read_bytes()
+    (tmp_path / damaged).write_bytes(raw[:len(raw) // 2])
+    out = tmp_path / "pose.json"
+    res = runner.invoke(app, ["localize", str(scene.query), "--map", str(tmp_path / "m.tif"), "--matcher", "sift",
+                              "--out", str(out)])
+    assert res.exit_code == 2, res.output
+    message = res.output.strip()
+    assert "\n" not in message and str(tmp_path / damaged) in message and "truncated" in message, message
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("damage", ["truncated", "empty", "not a zip"])
+def test_a_damaged_feature_cache_entry_is_a_miss_and_is_rewritten(tmp_path, damage):
+    grid = Grid(0.0, 0.0, 0.25, 64, 64)
+    path = write_geotiff(tmp_path / "m.tif", np.zeros((64, 64), np.uint8), grid)
+    cache = FeatureCache(tmp_path / "c")
+    ns = cache.namespace(path, make_matcher("sift"), 640)
+    w = Window(0, 0, 32, 24)
+    feats = {"kpts": np.arange(600, dtype=np.float32).reshape(300, 2), "desc": np.ones((300, 128), np.float32)}
+    cache.put(ns, w, feats)
+    entry = next((tmp_path / "c" / ns).glob("*.npz"))
+    raw = entry.read_bytes()
+    entry.write_bytes({"truncated": raw[:len(raw) // 2], "empty": b"", "not a zip": b"hello" * 100}[damage])
+    fresh = FeatureCache(tmp_path / "c")
+    assert fresh.get(ns, w) is None and fresh.misses == 1
+    fresh.put(ns, w, feats)
+    got = FeatureCache(tmp_path / "c").get(ns, w)
+    assert got is not None and np.array_equal(got["desc"], feats["desc"])
+
+
+def test_a_damaged_relit_cache_entry_is_a_miss(tmp_path):
+    grid = Grid(0.0, 0.0, 0.25, 64, 64)
+    cache = FeatureCache(tmp_path / "c")
+    key = {"map": "m", "n": 1}
+    image = np.random.default_rng(0).random((64, 64)).astype(np.float32)
+    cache.put_relit(key, image, grid)
+    tif = next((tmp_path / "c" / "relit").glob("*.tif"))
+    tif.write_bytes(tif.read_bytes()[:200])
+    assert FeatureCache(tmp_path / "c").get_relit(key) is None
+    cache = FeatureCache(tmp_path / "c")
+    cache.put_relit(key, image, grid)
+    assert np.array_equal(FeatureCache(tmp_path / "c").get_relit(key), image)
