@@ -35,6 +35,7 @@ from martian_cli.progress import progress_bar
 from martian_cli.relight import RelightConfig, check_sun, map_sun_from_metadata
 from martian_cli.relight import relight as relight_image
 
+from .acceptance import pose_evidence, position_covariance
 from .cache import FeatureCache, key_hash, relit_key
 from .geometry import Elevation, backproject_map, intersect_terrain, map_sidecar, open_elevation, solve_pnp
 from .matchers import Matcher, Matches, default_matcher, make_matcher
@@ -367,6 +368,11 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
               "conf_threshold_used": threshold, "windows": counts, "windows_used": used}
     if viz is not None and len(used):
         _draw(viz, image, cam, found, owner_all, keep, inliers, pnp, grid, elevation)
+    if pnp.R_world_from_cam is not None:  # a pose, accepted or not: what speaks for and against it
+        fields["evidence"] = pose_evidence(pnp, pts, uv, owner, cam, cfg.ransac_reproj_px,
+                                           _ground_z(grid, elevation, pnp.center_world))
+        cov = position_covariance(pnp.R_world_from_cam, pnp.center_world, pts[inliers], uv[inliers], cam)
+        fields["position_covariance_m2"] = None if cov is None else [[float(f"{v:.6g}") for v in r] for r in cov]
     if not pnp.ok:
         return finish(pnp.reason, **fields)
     lat, lon = grid.crs.to_latlon(pnp.center_world[0], pnp.center_world[1])
@@ -384,6 +390,19 @@ def _check_outputs(out, viz, query_path, map_path: Path, dtm, camera) -> None:
     cam_path = camera if isinstance(camera, (str, os.PathLike)) else None
     check_outputs({"--out": out, "--viz": viz},
                   [query_path, map_path, map_path.with_name(f"{map_path.stem}_depth.tif"), dtm, cam_path])
+
+
+def _ground_z(grid: Grid, elevation: Elevation, center_world) -> float | None:
+    """The elevation under a camera centre, where the elevation the localizer read covers it."""
+    col, row = grid.world_to_pixel(float(center_world[0]), float(center_world[1]))
+    col, row = int(round(float(col))), int(round(float(row)))
+    if not (0 <= col < grid.width and 0 <= row < grid.height):
+        return None
+    try:
+        z = float(elevation.window(grid.window(col, row, 1, 1))[0, 0])
+    except (UserError, IndexError, ValueError):
+        return None
+    return z if np.isfinite(z) else None
 
 
 def _counts(total: int) -> dict:

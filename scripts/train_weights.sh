@@ -9,7 +9,7 @@ MM=${MM:-.venv/bin/mars-mbl}
 PY=${PY:-.venv/bin/python}
 OUT=${OUT:-work-data/train12}
 JOBS=${JOBS:-2}
-STEPS=${STEPS:-3000}
+STEPS=${STEPS:-500}
 STAGE=${1:-all}
 SITES=$($PY -c "import tomllib; d = tomllib.load(open('configs/train_sites.toml', 'rb'))
 for s in d['site']: print(s['seed'], d['size_m'], s['craters'], s['rocks'], s['sand'], s['relief'])")
@@ -45,10 +45,14 @@ fi
 train() {  # MODEL CONFIG RUN: one thread each, so the runs share the CPU side by side; resumes
   local resume=""; [ -f "$3/last.pt" ] && resume="--resume"
   OMP_NUM_THREADS=1 $MM train --model "$1" --config "$2" --triplets "$OUT/triplets" --out "$3" --steps "$STEPS" \
-    --batch 4 --lr 6e-4 --val-every 100 --ckpt-every 25 --seed 0 $resume > "$OUT/logs/train-$(basename "$3").log" 2>&1
+    --batch 4 --lr 6e-4 --val-every 50 --val-max 48 --ckpt-every 25 --seed 0 $resume > "$OUT/logs/train-$(basename "$3").log" 2>&1
 }
-if want train; then  # the paper's ablation: Geo-LoFTR and LoFTR, same data, recipe, steps and seed
+if want train; then
+  # the paper's ablation (Geo-LoFTR vs LoFTR: same data, recipe, steps and seed) on the pretrained ALIKED
+  # image branch, and beside it Geo-LoFTR with the ResNet-FPN from scratch, to compare backbones at
+  # equal CPU time (metrics.csv: s_per_step)
   train geoloftr aliked "$OUT/runs/geoloftr-aliked" &
   train loftr aliked "$OUT/runs/loftr-aliked" &
+  train geoloftr compact "$OUT/runs/geoloftr-compact" &
   wait
 fi

@@ -53,11 +53,15 @@ MAX_POSE_TRIES = 4000
 FEATURE_MEMORY_BYTES = 4 << 30  # one map's window features per matcher (30 full-size LoFTR windows ~1.3 GB)
 RELIT_MEMORY_BYTES = 512 << 20  # relit areas kept in memory (a paper-size 1 km^2 area: 17 MB at 8 bits)
 RELIGHT_SUFFIX = "+relight"
+# localize's evidence about a pose (mbl.acceptance), kept per row to calibrate what "ok" may mean
+EVIDENCE_KEYS = ("inlier_ratio", "hull_share", "reprojection_rms_px", "windows_with_inliers", "runner_up_inliers",
+                 "tilt_deg", "altitude_above_ground_m")
 
 ROW_FIELDS = ("experiment", "condition", "query", "matcher", "status", "error_m", "error_xy_m", "error_z_m",
               "rotation_error_deg", "num_inliers", "num_matches", "runtime_s", "altitude_m",
               "query_sun_el_deg", "query_sun_az_deg", "query_sun_paper_az_deg", "query_lmst", "map",
-              "map_sun_el_deg", "map_sun_az_deg", "map_sun_paper_az_deg", "reason", "weights", "relight_cache")
+              "map_sun_el_deg", "map_sun_az_deg", "map_sun_paper_az_deg", "reason", "weights", "relight_cache",
+              *(f"ev_{k}" for k in EVIDENCE_KEYS), "position_sigma_m")
 
 
 # ------------------------------------------------------------------------------------------- renders
@@ -295,6 +299,10 @@ def make_row(exp_name: str, cond: Condition, i: int, query_meta: dict, map_name:
            "map_sun_az_deg": cond.map_sun.azimuth_deg, "map_sun_paper_az_deg": cond.map_sun.paper_azimuth_deg,
            "reason": result.get("reason"), "weights": result.get("weights"),
            "relight_cache": result.get("relight", {}).get("cache")}
+    ev = result.get("evidence") or {}
+    row.update({f"ev_{k}": ev.get(k) for k in EVIDENCE_KEYS})
+    cov = result.get("position_covariance_m2")
+    row["position_sigma_m"] = None if cov is None else float(np.sqrt(max(np.trace(np.asarray(cov, float)), 0.0)))
     if result["status"] == "ok":
         d = np.asarray(result["center_world"], float) - truth_c
         row.update(error_m=float(np.linalg.norm(d)), error_xy_m=float(np.hypot(d[0], d[1])),

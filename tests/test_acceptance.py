@@ -1,0 +1,58 @@
+"""Evidence beside a pose, and a position covariance that says how far a fix can be trusted."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from martian_cli.frames import PinholeCamera, rotation_from_ypr
+from mbl.acceptance import hull_share, position_covariance, runner_up_inliers
+from mbl.geometry import solve_pnp
+
+CAM = PinholeCamera(640, 480, 256.0, 256.0, 319.5, 239.5)
+
+
+def _scene(n=200, seed=0, altitude=100.0):
+    rng = np.random.default_rng(seed)
+    R = rotation_from_ypr(20.0, 3.0, -2.0)
+    C = np.array([1000.0, 2000.0, altitude])
+    uv = np.stack([rng.uniform(0, 640, n), rng.uniform(0, 480, n)], 1)
+    rays = np.stack([(uv[:, 0] - CAM.cx) / CAM.fx, (uv[:, 1] - CAM.cy) / CAM.fy, np.ones(n)], 1) @ R.T
+    ground = rng.uniform(-3.0, 3.0, n)  # relief of a few metres
+    t = (ground - C[2]) / rays[:, 2]
+    return R, C, C + t[:, None] * rays, uv
+
+
+def test_covariance_predicts_the_scatter_of_noisy_fixes():
+    R, C, pts, uv = _scene()
+    rng = np.random.default_rng(1)
+    centres, predicted = [], []
+    for _ in range(60):
+        noisy = uv + rng.normal(0, 0.7, uv.shape)
+        pnp = solve_pnp(pts, noisy, CAM, reproj_px=4.0)
+        assert pnp.ok
+        centres.append(pnp.center_world)
+        predicted.append(position_covariance(pnp.R_world_from_cam, pnp.center_world, pts, noisy, CAM))
+    empirical = np.cov(np.array(centres).T)
+    mean_pred = np.mean(predicted, axis=0)
+    ratio = np.diag(empirical) / np.diag(mean_pred)
+    assert np.all((ratio > 0.5) & (ratio < 2.0)), ratio
+    assert np.linalg.eigvalsh(mean_pred).min() > 0
+
+
+def test_hull_share_and_runner_up():
+    assert hull_share(np.array([[0, 0], [640, 0], [640, 480], [0, 480]], float), 640, 480) == 1.0
+    assert hull_share(np.array([[0, 0], [10, 0]], float), 640, 480) == 0.0
+    R, C, pts, uv = _scene(n=120)
+    # a second, consistent set of matches to another place: the runner-up sees it
+    _, C2, pts2, uv2 = _scene(n=60, seed=4)
+    pts_all = np.concatenate([pts, pts2 + np.array([300.0, 0.0, 0.0])])
+    uv_all = np.concatenate([uv, uv2])
+    inl = np.zeros(len(uv_all), bool)
+    inl[:120] = True
+    assert runner_up_inliers(pts_all, uv_all, inl, CAM, 1.5) >= 50
+    rng = np.random.default_rng(2)
+    junk = uv_all.copy()
+    junk[120:] = rng.uniform(0, 480, (60, 2))
+    assert runner_up_inliers(pts_all, junk, inl, CAM, 1.5) < 12
+    assert cv2.__version__  # OpenCV's RANSAC is what both use
