@@ -68,25 +68,79 @@ class Manifest:
         self.items: dict[str, dict] = {}
         if self._own_path.exists():
             self.items = read_json(self._own_path).get("items", {})
+        # entries whose files were found whole (checked once per process; what this process adds is whole)
+        self._whole: dict[str, dict] = {}
 
     def done(self, key: str) -> bool:
-        return key in self.items
+        return key in self.items and self._is_whole(key, self.items[key])
 
     def add(self, key: str, entry: dict) -> None:
         self.items[key] = entry
+        self._whole[key] = entry
         write_json(self._own_path, {"meta": self.meta, "items": self.items})
         self.merge()
 
+    def _is_whole(self, key: str, entry: dict) -> bool:
+        """Every file an entry lists exists and reads as complete (see `file_is_whole`): a resume must
+        not count a truncated image or a deleted depth file as done."""
+        if self._whole.get(key) == entry:
+            return True
+        files = entry.get("files") if isinstance(entry, dict) else None
+        if files is None and isinstance(entry, dict) and "file" in entry:
+            files = [entry["file"]]
+        if not all(file_is_whole(self.folder / f) for f in files or []):
+            return False
+        self._whole[key] = entry
+        return True
+
     def merge(self) -> dict:
+        """Merge the shards' files into manifest.json, leaving out entries whose files are missing or
+        damaged (so that a rerun makes them again)."""
         merged: dict[str, dict] = {}
         meta: dict = {}
         for p in sorted((self.folder / "manifest.d").glob("*.json")):
             d = read_json(p)
             meta.update(d.get("meta", {}))
-            merged.update(d.get("items", {}))
+            merged.update({k: e for k, e in d.get("items", {}).items() if self._is_whole(k, e)})
         out = {"meta": meta, "count": len(merged), "items": dict(sorted(merged.items()))}
         write_json(self.folder / "manifest.json", out)
         return out
+
+
+PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"
+
+
+def file_is_whole(path: str | os.PathLike) -> bool:
+    """A cheap completeness check of a written file: it exists, is not empty and, by its type, ends as it
+    should (PNG: the IEND chunk; NPZ: a readable zip directory with readable members; JSON: parses;
+    TIFF: every strip or tile lies inside the file)."""
+    path = Path(path)
+    try:
+        if not path.is_file() or path.stat().st_size == 0:
+            return False
+        suffix = path.suffix.lower()
+        if suffix == ".png":
+            with open(path, "rb") as fh:
+                fh.seek(-len(PNG_END), os.SEEK_END)
+                return fh.read() == PNG_END
+        if suffix == ".npz":
+            import zipfile
+
+            with zipfile.ZipFile(path) as zf:
+                return all(info.header_offset + info.compress_size <= path.stat().st_size for info in zf.infolist())
+        if suffix == ".json":
+            read_json(path)
+            return True
+        if suffix in (".tif", ".tiff"):
+            import tifffile
+
+            size = path.stat().st_size
+            with tifffile.TiffFile(path) as tif:
+                page = tif.pages[0]
+                return all(o + n <= size for o, n in zip(page.dataoffsets, page.databytecounts, strict=True))
+    except Exception:  # noqa: BLE001 - any failure to read it back means it is not whole
+        return False
+    return True
 
 
 def parse_shard(text: str | None) -> tuple[int, int]:

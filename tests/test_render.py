@@ -484,3 +484,51 @@ def test_render_dataset_refuses_an_out_of_range_auto_shard(cli, dataset_cfg, tmp
     res = cli("dataset", "--config", dataset_cfg, "--out", tmp_path / "ds", "--shard", "auto")
     assert res.exit_code == 2 and "--shard auto" in res.output, res.output
     assert len(res.output.strip().splitlines()) == 1 and not (tmp_path / "ds").exists()
+
+
+def test_resume_checks_the_files_of_each_manifest_entry(tmp_path):
+    from martian_cli.fileio import Manifest, file_is_whole
+    from martian_cli.geotiff import write_geotiff
+
+    q = tmp_path / "queries"
+    q.mkdir()
+    ok, buf = cv2.imencode(".png", np.full((40, 60), 90, np.uint8))
+    for i in range(4):
+        (q / f"obs_{i}.png").write_bytes(buf.tobytes())
+        np.savez_compressed(q / f"obs_{i}_depth.npz", depth=np.random.default_rng(i).random((40, 60)))
+        (q / f"obs_{i}.json").write_text("{}")
+    write_geotiff(tmp_path / "m.tif", np.random.default_rng(0).random((1100, 1100)).astype(np.float32),
+                  Grid(0.0, 0.0, 1.0, 1100, 1100, MarsCRS()))
+    m = Manifest(tmp_path, "0/1")
+    for i in range(4):
+        m.add(f"queries/obs_{i}", {"files": [f"queries/obs_{i}.png", f"queries/obs_{i}_depth.npz",
+                                             f"queries/obs_{i}.json"]})
+    m.add("maps/m", {"files": ["m.tif"]})
+    assert all(file_is_whole(p) for p in (*q.iterdir(), tmp_path / "m.tif"))
+    png = (q / "obs_0.png").read_bytes()
+    (q / "obs_0.png").write_bytes(png[:len(png) // 2])  # truncated image
+    (q / "obs_1_depth.npz").unlink()  # deleted depth
+    npz = (q / "obs_2_depth.npz").read_bytes()
+    (q / "obs_2_depth.npz").write_bytes(npz[:len(npz) - 30])  # truncated depth
+    tif = (tmp_path / "m.tif").read_bytes()
+    (tmp_path / "m.tif").write_bytes(tif[:len(tif) // 2])
+    again = Manifest(tmp_path, "0/1")  # the rerun
+    assert set(again.merge()["items"]) == {"queries/obs_3"}
+    assert not again.done("queries/obs_0") and again.done("queries/obs_3")
+    assert set(json.loads((tmp_path / "manifest.json").read_text())["items"]) == {"queries/obs_3"}
+
+
+def test_dataset_resume_redoes_a_truncated_png_and_a_deleted_depth(cli, dataset_cfg, tmp_path):
+    out = tmp_path / "d"
+    args = ("dataset", "--config", dataset_cfg, "--out", out, "--n-obs", 1, "--map-el", "90")
+    assert cli(*args).exit_code == 0
+    png = out / "queries" / "obs_000000.png"
+    whole = png.read_bytes()
+    png.write_bytes(whole[:len(whole) // 2])
+    res = cli(*args)
+    assert res.exit_code == 0 and "rendered 1," in res.output, res.output
+    assert png.read_bytes() == whole
+    (out / "queries" / "obs_000000_depth.npz").unlink()
+    res = cli(*args)
+    assert "rendered 1," in res.output and (out / "queries" / "obs_000000_depth.npz").is_file(), res.output
+    assert "rendered 0," in cli(*args).output
