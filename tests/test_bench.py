@@ -348,3 +348,22 @@ def test_sun_val_refuses_triplets_without_suns_and_unmatched_relit_folders(sun_t
     with pytest.raises(UserError, match="was not made with"):
         run_sun_val(sun_triplets / "plain", tmp_path / "o", {"sift": ("sift", None)}, relit=sun_triplets / "plain",
                     progress=False)
+
+
+@pytest.mark.parametrize("command", [["speed"], ["val", "--weights", "a=b.pt", "--triplets", "p=t"],
+                                     ["accuracy", "--experiment", "sun-el"]])
+@pytest.mark.parametrize("threads", ["0", "-1"])
+def test_threads_below_one_is_refused_before_any_work(monkeypatch, tmp_path, command, threads):
+    import mbl.bench.accuracy
+    import mbl.bench.speed
+    import mbl.bench.val
+
+    def started(*a, **k):
+        raise AssertionError("the work started before the check")
+
+    for mod, name in ((mbl.bench.speed, "run_speed"), (mbl.bench.val, "run_val"),
+                      (mbl.bench.accuracy, "run_accuracy")):
+        monkeypatch.setattr(mod, name, started)
+    res = runner.invoke(app, ["bench", *command, "--threads", threads, "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2, res.output
+    assert f"--threads {threads}: need at least 1" in res.output and len(res.output.strip().splitlines()) == 1

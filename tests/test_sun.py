@@ -222,3 +222,14 @@ def test_cli_bad_input(cli, args, message):
     assert res.exit_code == 2
     lines = res.output.strip().splitlines()
     assert len(lines) == 1 and message in lines[0] and "Traceback" not in res.output
+
+
+@pytest.mark.parametrize("args, option", [(["--lat", "18.43", "--lon", "nan"], "--lon"),
+                                          (["--lat", "18.43", "--lon", "inf"], "--lon"),
+                                          (["--lat", "nan", "--lon", "77.44"], "--lat")])
+@pytest.mark.parametrize("as_json", [False, True])
+def test_cli_non_finite_lat_lon_is_one_line_and_prints_nothing_else(cli, args, option, as_json):
+    res = cli(*args, "--utc", "2031-05-10T12:00:00Z", *(["--json"] if as_json else []))
+    assert res.exit_code == 2, res.output
+    assert res.output.strip().startswith("error:") and len(res.output.strip().splitlines()) == 1, res.output
+    assert option in res.output and "finite" in res.output

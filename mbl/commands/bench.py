@@ -28,6 +28,12 @@ def _pairs(items: list[str], option: str = "--weights", form: str = "MATCHER=CHE
     return pairs
 
 
+def _check_threads(threads: int | None) -> None:
+    if threads is not None and threads < 1:
+        raise UserError(f"--threads {threads}: need at least 1 (a count of CPU threads), or leave it out for "
+                        "PyTorch's default")
+
+
 def register(app: typer.Typer) -> None:
     from mbl.bench.experiments import EXPERIMENTS, PROTOCOLS
     from mbl.matchers import MATCHERS
@@ -66,6 +72,7 @@ def register(app: typer.Typer) -> None:
                                      "summary.md, PNGs), renders cached in OUT/renders/."),
     ):
         """Run (or resume) one experiment: render what it needs, localize every query with every matcher."""
+        _check_threads(threads)
         from mbl.bench.accuracy import run_accuracy
 
         res = run_accuracy(experiment, out_dir, matchers=_csv(matchers), weights=_pairs(weights), queries=queries,
@@ -104,6 +111,7 @@ def register(app: typer.Typer) -> None:
         out_dir: Path = typer.Option(Path("results/speed"), "--out", help="Folder for speed.json and speed.md."),
     ):
         """Time LoFTR and Geo-LoFTR per window and per query (naive vs cached map side), with peak memory."""
+        _check_threads(threads)
         from mbl.bench.speed import SpeedConfig, run_speed
 
         cfg = SpeedConfig(configs=tuple(_csv(configs) or ()), size=parse_size(size, "--size", 8), repeats=repeats,
@@ -127,6 +135,7 @@ def register(app: typer.Typer) -> None:
     ):
         """Score checkpoints on the held-out triplets of triplet folders: match precision at 1 and 3 px, as
         `train` validates."""
+        _check_threads(threads)
         from mbl.bench.val import run_val
 
         if val_max < 1:

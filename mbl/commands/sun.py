@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import json
+import math
 from enum import Enum
 
 import typer
 
+from martian_cli.errors import UserError
 from martian_cli.frames import compass_to_paper_az
 from martian_cli.sun import format_hms, solar_irradiance_w_m2, sun_for
 
@@ -39,6 +41,9 @@ def register(app: typer.Typer) -> None:
         convention instead, counterclockwise from east (martian = 90 - compass). For --date/--lmst the UTC
         instant is the first one at or after 00:00 UTC of that date with that LMST.
         """
+        for option, value in (("--lat", lat), ("--lon", lon)):
+            if not math.isfinite(value):
+                raise UserError(f"{option} {value}: must be a finite number of degrees")
         sun = sun_for(lat, lon, utc=utc, date=date, lmst=lmst)
         when = sun.utc
         az = sun.azimuth_deg if az_convention is AzConvention.compass else compass_to_paper_az(sun.azimuth_deg)
