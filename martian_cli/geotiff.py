@@ -182,11 +182,14 @@ def _crs_of(tags) -> MarsCRS:
     return MarsCRS(radius, lat_ts, lon0)
 
 
-def read_geotiff(path: str | os.PathLike, window: tuple[int, int, int, int] | None = None) -> Raster:
+def read_geotiff(path: str | os.PathLike, window: tuple[int, int, int, int] | None = None,
+                 elevation: bool = False) -> Raster:
     """Read a GeoTIFF (first band) or a window (col0, row0, width, height) of it.
 
     Windows of tiled or striped files decode only the segments they touch, so multi-GB mosaics can be
-    cropped on a laptop. Float rasters come back as float32 with no-data as NaN.
+    cropped on a laptop. Float rasters come back as float32 with no-data as NaN. `elevation`: the caller
+    reads heights, so every raster (unsigned integers too) comes back as float32 with its GDAL no-data
+    value as NaN; otherwise unsigned-integer images keep their type and values.
     """
     path = check_file(path, "a GeoTIFF file")
     try:
@@ -210,13 +213,21 @@ def read_geotiff(path: str | os.PathLike, window: tuple[int, int, int, int] | No
         nodata = page.tags[TAG_GDAL_NODATA].value if TAG_GDAL_NODATA in page.tags else None
     if data.ndim == 3:  # multi-sample: keep the first band
         data = data[..., 0]
-    if data.dtype.kind == "f" or (nodata not in (None, "", "nan") and data.dtype.kind != "u"):
+    if data.dtype.kind == "f" or elevation or (nodata not in (None, "", "nan") and data.dtype.kind != "u"):
         data = data.astype(np.float32)
         if nodata not in (None, "", "nan"):
             nd = float(nodata)
             if math.isfinite(nd):
                 data[data == np.float32(nd)] = np.nan
     return Raster(data, grid.window(c0, r0, w, h))
+
+
+def check_elevation_raster(path: str | os.PathLike, option: str = "--dtm") -> None:
+    """Refuse an 8-bit integer raster as an elevation model: it is an image (a map), not heights."""
+    dtype = read_dtype(path)
+    if dtype.kind in "ui" and dtype.itemsize == 1:
+        raise UserError(f"{option} {path}: an 8-bit raster is an image, not an elevation model; give a DTM in "
+                        "metres (float32, or 16/32-bit integers)")
 
 
 def _read_window(tif, page, c0, r0, w, h) -> np.ndarray:

@@ -43,7 +43,7 @@ from scipy import ndimage
 from .errors import UserError
 from .fileio import check_outputs, check_writable, read_json
 from .frames import sun_direction
-from .geotiff import read_geotiff, read_grid, write_geotiff
+from .geotiff import check_elevation_raster, read_geotiff, read_grid, write_geotiff
 from .shading import MODELS, cast_shadows, hillshade
 from .site import resample_to
 
@@ -489,6 +489,7 @@ def relight_geotiff(map_path: str | os.PathLike, dtm_path: str | os.PathLike, ou
     check_writable(conf_path, "--confidence")
     grid = read_grid(map_path)
     dtm_grid = read_grid(dtm_path)
+    check_elevation_raster(dtm_path)
     if not dtm_grid.crs.same_as(grid.crs):
         raise UserError(f"{dtm_path} is in another CRS ({dtm_grid.crs.to_dict()}) than the map "
                         f"({grid.crs.to_dict()}); reproject the DTM onto the map's CRS first")
@@ -527,7 +528,7 @@ def relight_geotiff(map_path: str | os.PathLike, dtm_path: str | os.PathLike, ou
     target_sun = check_sun(target_sun, "query sun")
 
     image = read_geotiff(map_path)
-    dtm = resample_to(read_geotiff(dtm_path, window), grid)
+    dtm = resample_to(read_geotiff(dtm_path, window, elevation=True), grid)
     relit, conf = relight(image.data, dtm, grid.res, map_sun, target_sun, config)
     write_geotiff(out_path, relit, grid)
     write_geotiff(conf_path, conf, grid)

@@ -41,7 +41,7 @@ class Product:
             return read_hirise_dtm(self.path, window)
         if self.format == "hirise-ortho":
             return read_hirise_ortho(self.path, window=window)
-        raster = read_geotiff(self.path, window)
+        raster = read_geotiff(self.path, window, elevation=self.role == "dtm")
         data = raster.data.astype(np.float32, copy=False)
         if self.role == "ortho" and raster.data.dtype.kind == "u":
             data[raster.data == 0] = np.nan  # DN 0 is no-data in integer orthos (HiRISE's CORE_NULL)

@@ -17,7 +17,7 @@ import numpy as np
 
 from martian_cli.errors import UserError
 from martian_cli.frames import Grid, PinholeCamera
-from martian_cli.geotiff import Raster, read_geotiff, read_grid
+from martian_cli.geotiff import Raster, check_elevation_raster, read_geotiff, read_grid
 from martian_cli.site import resample_to, sample_pixels
 
 # ------------------------------------------------------------------------------------ elevation
@@ -39,6 +39,7 @@ class DtmElevation(Elevation):
     def __init__(self, path: str | os.PathLike, map_grid: Grid, area_bounds, z_top: float | None = None):
         path = Path(path)
         dtm_grid = read_grid(path)
+        check_elevation_raster(path)
         if not dtm_grid.crs.same_as(map_grid.crs):
             raise UserError(f"{path}: the DTM is in another CRS than the map ({dtm_grid.crs.to_dict()} vs "
                             f"{map_grid.crs.to_dict()}); reproject it onto the map's CRS first")
@@ -53,7 +54,7 @@ class DtmElevation(Elevation):
         c1, r1 = dtm_grid.world_to_pixel(xmax, ymin)
         c0, r0 = max(0, int(np.floor(c0)) - 2), max(0, int(np.floor(r0)) - 2)
         c1, r1 = min(dtm_grid.width, int(np.ceil(c1)) + 3), min(dtm_grid.height, int(np.ceil(r1)) + 3)
-        raster = read_geotiff(path, (c0, r0, c1 - c0, r1 - r0))
+        raster = read_geotiff(path, (c0, r0, c1 - c0, r1 - r0), elevation=True)
         if raster.data.dtype.kind != "f":
             raster = Raster(raster.data.astype(np.float32), raster.grid)
         self.raster = raster
@@ -66,7 +67,7 @@ class DtmElevation(Elevation):
         """The map camera's z_top (sidecar), else the renderer's rule on the whole DTM: 1 m above its
         highest point, in whole metres; read once, and only by depth-aware matchers."""
         if self._z_top is None:
-            z = read_geotiff(self.path).data
+            z = read_geotiff(self.path, elevation=True).data
             finite = np.isfinite(z)
             if finite.any():
                 self._z_top = float(np.ceil(z[finite].max() + 1.0))

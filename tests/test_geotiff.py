@@ -120,3 +120,18 @@ def test_a_corrupt_or_truncated_geotiff_is_a_user_error_naming_the_file(tmp_path
     with pytest.raises(UserError, match="corrupt or truncated GeoTIFF") as err:
         read_geotiff(path, window)
     assert str(path) in str(err.value) and "\n" not in str(err.value)
+
+
+def test_unsigned_integer_no_data_is_nan_when_read_as_elevation(tmp_path):
+    from martian_cli.geotiff import TAG_GDAL_NODATA, TAG_PIXEL_SCALE, TAG_TIEPOINT
+
+    z = np.array([[100, 65535], [200, 300]], np.uint16)
+    path = tmp_path / "dtm_u16.tif"
+    tifffile.imwrite(path, z, extratags=[(TAG_PIXEL_SCALE, "d", 3, (1.0, 1.0, 0.0), True),
+                                         (TAG_TIEPOINT, "d", 6, (0, 0, 0, 0.0, 2.0, 0.0), True),
+                                         (TAG_GDAL_NODATA, "s", 0, "65535", True)])
+    heights = read_geotiff(path, elevation=True).data
+    assert heights.dtype == np.float32 and np.isnan(heights[0, 1])
+    assert heights[[0, 1, 1], [0, 0, 1]].tolist() == [100.0, 200.0, 300.0]
+    image = read_geotiff(path).data  # as an image: the values as stored
+    assert image.dtype == np.uint16 and image[0, 1] == 65535

@@ -419,3 +419,13 @@ def test_a_damaged_relit_cache_entry_is_a_miss(tmp_path):
     cache = FeatureCache(tmp_path / "c")
     cache.put_relit(key, image, grid)
     assert np.array_equal(FeatureCache(tmp_path / "c").get_relit(key), image)
+
+
+def test_an_8_bit_dtm_is_refused(scene, tmp_path):
+    dtm = scene.site.dtm()
+    write_geotiff(tmp_path / "dtm8.tif", np.clip(dtm.data - np.nanmin(dtm.data), 0, 255).astype(np.uint8), dtm.grid)
+    out = tmp_path / "pose.json"
+    res = runner.invoke(app, ["localize", str(scene.query), "--map", str(scene.map), "--dtm", str(tmp_path / "dtm8.tif"),
+                              "--out", str(out)])
+    assert res.exit_code == 2 and "an 8-bit raster is an image, not an elevation model" in res.output, res.output
+    assert len(res.output.strip().splitlines()) == 1 and not out.exists()

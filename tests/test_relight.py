@@ -328,3 +328,32 @@ def test_cli_unwritable_out_fails_before_the_work(files, monkeypatch, case):
     assert code == 2, text
     assert len(text.strip().splitlines()) == 1 and "Traceback" not in text, text
     assert not (files / "sub.tif").exists()
+
+
+def test_cli_refuses_an_8_bit_dtm(files):
+    dtm = read_geotiff(files / "dtm.tif")
+    write_geotiff(files / "dtm8.tif", np.clip(dtm.data - np.nanmin(dtm.data), 0, 255).astype(np.uint8), dtm.grid)
+    code, text = run([files / "map.tif", "--dtm", files / "dtm8.tif", "--map-sun", "20,45", "--query-sun", "40,225",
+                      "--out", files / "relit.tif"])
+    assert code == 2 and "an 8-bit raster is an image, not an elevation model" in text, text
+    assert len(text.strip().splitlines()) == 1 and not (files / "relit.tif").exists()
+
+
+def test_a_uint16_dtm_no_data_gets_no_confidence(files):
+    from martian_cli.geotiff import TAG_GDAL_NODATA, TAG_PIXEL_SCALE, TAG_TIEPOINT, _geokeys
+
+    dtm = read_geotiff(files / "dtm.tif")
+    g = dtm.grid
+    z = np.round(dtm.data - np.nanmin(dtm.data) + 1000).astype(np.uint16)
+    z[:, : g.width // 2] = 0  # no-data on the west half
+    d, dbl, asc = _geokeys(g.crs)
+    tifffile = pytest.importorskip("tifffile")
+    tifffile.imwrite(files / "dtm16.tif", z, extratags=[
+        (TAG_PIXEL_SCALE, "d", 3, (g.res, g.res, 0.0), True), (TAG_TIEPOINT, "d", 6, (0, 0, 0, g.x0, g.y0, 0), True),
+        (34735, "H", len(d), d, True), (34736, "d", len(dbl), dbl, True), (34737, "s", 0, asc, True),
+        (TAG_GDAL_NODATA, "s", 0, "0", True)])
+    code, text = run([files / "map.tif", "--dtm", files / "dtm16.tif", "--map-sun", "20,45", "--query-sun",
+                      "40,225", "--out", files / "relit.tif"])
+    assert code == 0, text
+    conf = read_geotiff(files / "relit_confidence.tif").data
+    assert conf[:, : conf.shape[1] // 2 - 4].max() == 0.0 and conf[:, conf.shape[1] // 2 + 4:].max() > 0.5
