@@ -1,8 +1,11 @@
 """Map-side feature cache: window features computed once per map, kept on disk and in memory.
 
-A namespace (one folder) is keyed by the map file (path, size, mtime), the matcher's identity (name,
-weights, settings), the resize and, for depth-aware matchers, the elevation file and z_top; inside it each
-window's features are one `.npz` named by its box, so a new window layout reuses the windows it shares.
+A namespace (one folder) is keyed by the map file's content (`content_stamp`: a SHA-256 of the whole file
+up to 64 MiB, else of its size, head, tail and 256 blocks spread over it), the matcher's identity (name,
+weights, settings, library versions), the resize and, for depth-aware matchers, the elevation file's
+content and z_top: a file replaced by another of the same size and mtime (`cp -p`, `rsync -a`) is another
+key, and entries keyed the old way (path, size, mtime) are simply never hit. Inside it each window's
+features are one `.npz` named by its box, so a new window layout reuses the windows it shares.
 A map relit to a query's sun (`localize --relight`) is another map: its windows get their own namespace,
 keyed by the relit area's key, and the relit area itself is kept under `relit/<key>.tif` (georeferenced,
 to look at), keyed by the map, the elevation under it, both suns, the area and the relight settings.
@@ -15,6 +18,7 @@ import contextlib
 import hashlib
 import json
 import os
+import time
 import zipfile
 import zlib
 from collections import OrderedDict
@@ -31,16 +35,52 @@ from .geometry import Elevation
 from .matchers.base import Features, Matcher
 from .search import Window
 
+FULL_HASH_BYTES = 64 << 20  # files up to this size are hashed whole
+SAMPLE_BLOCKS = 256  # larger ones: their size, head, tail and this many blocks spread evenly over them
+SAMPLE_BLOCK_BYTES = 64 << 10
+HEAD_BYTES = 1 << 20  # the head and the tail hold a TIFF's header and directories
+STABLE_NS = 3 * 10**9  # a file unchanged this long is memoized on its stat
+_STAMPS: dict[tuple, dict] = {}  # (path, dev, ino, size, mtime_ns, ctime_ns) -> stamp, for this process
 
-def _file_stamp(path: str | os.PathLike) -> dict:
+
+def _content_digest(path: Path, size: int) -> tuple[str, str]:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        if size <= FULL_HASH_BYTES:
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                h.update(chunk)
+            return "sha256", h.hexdigest()
+        h.update(str(size).encode())
+        step = (size - SAMPLE_BLOCK_BYTES) / (SAMPLE_BLOCKS - 1)
+        spans = [(0, HEAD_BYTES), (size - HEAD_BYTES, HEAD_BYTES)]
+        spans += [(round(i * step), SAMPLE_BLOCK_BYTES) for i in range(SAMPLE_BLOCKS)]
+        for offset, n in spans:
+            f.seek(offset)
+            h.update(f.read(n))
+    return f"sha256-sampled:{HEAD_BYTES}+{SAMPLE_BLOCKS}x{SAMPLE_BLOCK_BYTES}", h.hexdigest()
+
+
+def content_stamp(path: str | os.PathLike) -> dict:
+    """What a file's features depend on: its content, not its name or times. The whole file is hashed up
+    to FULL_HASH_BYTES; a larger one (a GB map) by its size, head, tail and SAMPLE_BLOCKS fixed blocks
+    spread over it (18 MiB read). Memoized per process on the file's stat, ctime included (which
+    `cp -p` and `rsync -a` cannot set back), once the file has not changed for a few seconds (ctime ticks
+    are coarse: a change within the same tick would otherwise look the same)."""
     p = Path(path).resolve()
     st = p.stat()
-    return {"path": str(p), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
+    memo = (str(p), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+    stamp = _STAMPS.get(memo)
+    if stamp is None:
+        method, digest = _content_digest(p, st.st_size)
+        stamp = {"size": st.st_size, "hash": method, "digest": digest}
+        if time.time_ns() - max(st.st_ctime_ns, st.st_mtime_ns) > STABLE_NS:
+            _STAMPS[memo] = stamp
+    return dict(stamp)
 
 
 def _elevation_stamp(elevation: Elevation, with_z_top: bool = True) -> dict:
     kind, _, path = elevation.source.partition(":")
-    stamp = {"kind": kind, **_file_stamp(path)}
+    stamp = {"kind": kind, **content_stamp(path)}
     if with_z_top:
         stamp["z_top"] = elevation.z_top
     return stamp
@@ -56,7 +96,7 @@ def relit_key(map_path: str | os.PathLike, elevation: Elevation, map_sun, query_
     area (col0, row0, col1, row1 map pixels: exposure and filters depend on it) and the relight settings."""
     # the relight uses relative heights: a DTM's z_top (a full read) changes nothing; a depth map's does
     kind = elevation.source.partition(":")[0]
-    return {"map": _file_stamp(map_path), "elevation": _elevation_stamp(elevation, with_z_top=kind == "depth"),
+    return {"map": content_stamp(map_path), "elevation": _elevation_stamp(elevation, with_z_top=kind == "depth"),
             "map_sun": [float(v) for v in map_sun], "query_sun": [float(v) for v in query_sun],
             "area_px": [int(v) for v in area_px], "relight": config}
 
@@ -96,14 +136,15 @@ class FeatureCache:
                   elevation: Elevation | None = None, relit: str | None = None) -> str:
         """The key of a map's features under one matcher and preprocessing (and elevation, for depth);
         `relit`: the `key_hash` of the relit area the windows are cut from (None: the map as it is)."""
-        key = {"map": _file_stamp(map_path), "matcher": matcher.identity(), "resize_long_side": resize_long_side}
+        key = {"map": content_stamp(map_path), "matcher": matcher.identity(), "resize_long_side": resize_long_side}
         if matcher.uses_depth and elevation is not None:
             key["elevation"] = _elevation_stamp(elevation)
         if relit is not None:
             key["relit"] = relit  # relit and plain windows never share features
         ns = key_hash(key)
         if self.folder is not None and not (self.folder / ns / "key.json").exists():
-            write_json(self.folder / ns / "key.json", key)  # what the folder holds, for people
+            # what the folder holds, for people (the path is not part of the key)
+            write_json(self.folder / ns / "key.json", {**key, "map_path": str(Path(map_path).resolve())})
         return ns
 
     def _path(self, ns: str, window: Window) -> Path:

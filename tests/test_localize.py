@@ -285,8 +285,7 @@ def test_feature_cache_keys_on_map_file_and_matcher(tmp_path):
     got = fresh.get(ns, w)
     assert got is not None and all(np.array_equal(got[k], feats[k]) for k in feats)
     assert fresh.namespace(path, sift, 512) != ns  # another resize: other features
-    st = os.stat(path)
-    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))  # the map changed
+    write_geotiff(path, np.ones((64, 64), np.uint8), grid)  # the map changed
     assert fresh.namespace(path, sift, 640) != ns
 
 
