@@ -58,7 +58,11 @@ class KeypointLightGlue(Matcher):
         self._torch = torch
 
     def identity(self) -> str:
-        return f"{self.name}:{self.weights}:n{self.num_keypoints}"
+        import kornia
+        import torch
+
+        # the window features depend on the libraries too (as SIFT's on OpenCV's)
+        return f"{self.name}:{self.weights}:n{self.num_keypoints}:torch{torch.__version__}:kornia{kornia.__version__}"
 
     def _describe(self, image: np.ndarray) -> Features:
         torch = self._torch

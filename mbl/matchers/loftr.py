@@ -83,7 +83,11 @@ class LoftrMatcher(Matcher):
         self._query_memo = None
 
     def identity(self) -> str:
-        return f"{self.name}:{self._sha}:{self.model.config.name}"
+        import kornia
+
+        # the window features depend on the libraries too (as SIFT's on OpenCV's)
+        return (f"{self.name}:{self._sha}:{self.model.config.name}"
+                f":torch{self._torch.__version__}:kornia{kornia.__version__}")
 
     # -- tensors <-> cacheable features
     def _pad(self, images: list[np.ndarray], extra: list[np.ndarray] | None = None):
