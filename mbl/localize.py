@@ -168,7 +168,9 @@ def prepare_query(image: np.ndarray, long_side: int, yaw_deg: float | None = Non
 
     Returns the prepared image and the 3x3 affine from original to prepared pixel coordinates. A query
     with heading `yaw` (image top towards azimuth yaw, compass) turns clockwise by yaw; the canvas grows
-    to hold the whole rotated image.
+    to hold the whole rotated image, at the scale of an unturned query (long_side / max(h, w): the scale
+    the matcher expects), so a turned canvas is larger than long_side; its black corners are marked by
+    `query_valid_mask`.
     """
     h, w = image.shape
     A = np.eye(3)
@@ -178,11 +180,11 @@ def prepare_query(image: np.ndarray, long_side: int, yaw_deg: float | None = Non
         corners = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1]], float) @ R.T
         lo, hi = corners[:, :2].min(axis=0), corners[:, :2].max(axis=0)
         R[:2, 2] -= lo
-        size = np.ceil(hi - lo).astype(int) + 1
+        size = np.ceil(hi - lo - 1e-6).astype(int) + 1  # (not one more on rounding noise: 90, 180 deg)
         img = cv2.warpAffine(image, R[:2], (int(size[0]), int(size[1])), flags=cv2.INTER_LINEAR,
                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         A = R
-    s = long_side / max(img.shape)
+    s = long_side / max(h, w)
     if s != 1.0:
         new = (max(8, int(round(img.shape[1] * s))), max(8, int(round(img.shape[0] * s))))
         sx, sy = new[0] / img.shape[1], new[1] / img.shape[0]
@@ -190,6 +192,36 @@ def prepare_query(image: np.ndarray, long_side: int, yaw_deg: float | None = Non
         # cv2.resize maps pixel centres: u' = (u + 0.5) s - 0.5
         A = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]]) @ A
     return img, A
+
+
+def query_valid_mask(shape: tuple[int, int], A: np.ndarray, prepared_shape: tuple[int, int],
+                     edge_px: int = 4) -> np.ndarray:
+    """Where the prepared query (`prepare_query`: `shape` -> `prepared_shape` by `A`) shows the image: an
+    all-ones image warped by A, eroded by `edge_px` prepared pixels from the black corners of a turned
+    query (features there see the edge, not the ground); the canvas border itself is not eroded."""
+    ones = np.ones(shape, np.uint8)
+    valid = cv2.warpAffine(ones, A[:2], (int(prepared_shape[1]), int(prepared_shape[0])), flags=cv2.INTER_NEAREST,
+                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    if edge_px > 0 and not valid.all():
+        disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * edge_px + 1, 2 * edge_px + 1))
+        valid = cv2.erode(valid, disk)  # the default border value leaves the canvas border alone
+    return valid.astype(bool)
+
+
+def _keep_valid_query(found: list[_WindowMatches], valid: np.ndarray, counts: dict) -> list[_WindowMatches]:
+    """Drop the matches whose prepared query keypoint lies off `valid` (see `query_valid_mask`)."""
+    if valid.all():
+        return found
+    h, w = valid.shape
+    kept = []
+    for f in found:
+        q = np.rint(f.matches.kpts_query).astype(int)
+        ok = valid[np.clip(q[:, 1], 0, h - 1), np.clip(q[:, 0], 0, w - 1)]
+        if ok.any():
+            mt = Matches(f.matches.kpts_query[ok], f.matches.kpts_window[ok], f.matches.conf[ok])
+            kept.append(replace(f, matches=mt, pts_world=f.pts_world[ok], uv_query=f.uv_query[ok]))
+    counts["matched"] = len(kept)
+    return kept
 
 
 def _apply(A: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -326,6 +358,7 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
     if reason:
         return finish(reason, num_matches=0, num_inliers=0, windows=_counts(len(windows)))
     prepared, A = prepare_query(image, cfg.resize_long_side, yaw_prior_deg)
+    valid = query_valid_mask(image.shape, A, prepared.shape)  # a turned query's black corners: False
     qfeats = None if cfg.per_pair else m.encode_query(prepared)
     A_inv = np.linalg.inv(A)
     times["query"] = time.perf_counter() - t
@@ -342,6 +375,7 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
     # -- map windows: read, skip, encode (or take from the cache), match
     found, counts = _match_windows(m, read_map, grid, windows, elevation, cfg, qfeats, prepared, A_inv, cam,
                                    store, ns, times, progress)
+    found = _keep_valid_query(found, valid, counts)
 
     # -- global confidence threshold, then PnP
     t = time.perf_counter()

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -26,8 +27,8 @@ from martian_cli.synth import ORTHO_DN_PER_ALBEDO
 from mbl.cache import FeatureCache
 from mbl.cli import app
 from mbl.geometry import intersect_terrain
-from mbl.localize import LocalizeConfig, localize, prepare_query, select_confident
-from mbl.matchers import make_matcher
+from mbl.localize import LocalizeConfig, localize, prepare_query, query_valid_mask, select_confident
+from mbl.matchers import Matcher, Matches, make_matcher
 from mbl.search import Window
 
 runner = CliRunner()
@@ -94,10 +95,71 @@ def test_yaw_prior_turns_the_query_north_up(yaw):
     img, A = prepare_query(np.zeros((cam.height, cam.width), np.uint8), 640, yaw_deg=yaw)
     d = np.diff(uv @ A[:2, :2].T + A[:2, 2], axis=0)[0]
     assert d[1] < 0 and abs(np.degrees(np.arctan2(d[0], -d[1]))) < 0.1
-    assert max(img.shape) == 640
+    assert max(img.shape) >= 640  # the turned canvas keeps the scale: it grows past the long side
     corners = np.array([[0, 0], [639, 0], [0, 479], [639, 479]], float) @ A[:2, :2].T + A[:2, 2]
     assert (corners >= -0.5).all() and (corners[:, 0] <= img.shape[1] - 0.5).all()  # nothing cut off
     assert (corners[:, 1] <= img.shape[0] - 0.5).all()
+
+
+def test_a_turned_query_keeps_the_scale_of_an_unturned_one():
+    """At 45 deg the rotated canvas is 1.41x larger; the query is scaled as an unrotated one of its size
+    (long_side / max(h, w)), not shrunk to fit the canvas into long_side (0.81x)."""
+    image = np.full((960, 1280), 100, np.uint8)
+    plain, A0 = prepare_query(image, 640)
+    turned, A = prepare_query(image, 640, yaw_deg=45.0)
+    assert plain.shape == (480, 640)
+    np.testing.assert_allclose(np.linalg.svd(A[:2, :2], compute_uv=False), [0.5, 0.5], atol=2e-3)
+    np.testing.assert_allclose(np.linalg.svd(A0[:2, :2], compute_uv=False), [0.5, 0.5], atol=1e-9)
+    assert 780 <= max(turned.shape) <= 800  # (1280 + 960) / sqrt(2) / 2 = 792
+    pts = np.array([[0, 0], [1279, 0], [0, 959], [1279, 959], [640.2, 480.7]])
+    back = (pts @ A[:2, :2].T + A[:2, 2]) @ np.linalg.inv(A)[:2, :2].T + np.linalg.inv(A)[:2, 2]
+    np.testing.assert_allclose(back, pts, atol=1e-9)  # the affine's round trip
+    q = pts @ A[:2, :2].T + A[:2, 2]
+    assert (q >= -0.5).all() and (q[:, 0] <= turned.shape[1] - 0.5).all() and (q[:, 1] <= turned.shape[0] - 0.5).all()
+    for yaw in (90.0, 180.0, -90.0):  # a quarter turn fills its canvas: nothing is masked, no extra row
+        img, A = prepare_query(np.ones((481, 643), np.uint8), 640, yaw_deg=yaw)
+        assert max(img.shape) == 640 and query_valid_mask((481, 643), A, img.shape).all()
+
+
+class _EveryPixelMatcher(Matcher):
+    """Matches a grid over the whole prepared query (the black corners of a turned one included) to
+    random window pixels, all at confidence 1."""
+
+    name = "every-pixel"
+
+    def encode_query(self, image):
+        h, w = image.shape
+        u, v = np.meshgrid(np.arange(0.0, w, 3.0), np.arange(0.0, h, 3.0))
+        return {"kpts": np.stack([u.ravel(), v.ravel()], 1)}
+
+    def encode_window(self, image, depth_norm=None):
+        return {"size": np.array(image.shape)}
+
+    def match_features(self, query, window):
+        n, (h, w) = len(query["kpts"]), window["size"]
+        kw = np.random.default_rng(0).uniform([0, 0], [w - 1, h - 1], (n, 2))
+        return Matches(query["kpts"], kw, np.ones(n))
+
+
+def test_no_match_survives_from_the_black_corners_of_a_turned_query(scene, monkeypatch):
+    """What reaches PnP lies inside the turned image, a few pixels clear of its edge with the black
+    corners (where a matcher sees the edge, not the ground)."""
+    seen = {}
+
+    def capture(pts, uv, *args, **kwargs):
+        seen["uv"] = uv
+        raise RuntimeError("captured")
+
+    monkeypatch.setattr(sys.modules["mbl.localize"], "solve_pnp", capture)  # the module, not mbl.localize()
+    cfg = LocalizeConfig(search_size_m=40.0, window_width_px=256, top_k_per_window=10**6, min_matches=1)
+    with pytest.raises(RuntimeError, match="captured"):
+        localize(scene.query, scene.map, dtm=scene.dtm, matcher=_EveryPixelMatcher(), config=cfg,
+                 prior=tuple(float(v) for v in scene.prior.split(",")), yaw_prior_deg=45.0)
+    uv, cam = seen["uv"], scene.cam
+    assert len(uv) > 10000  # the inside is kept
+    inset = np.minimum.reduce([uv[:, 0] + 0.5, uv[:, 1] + 0.5, cam.width - 0.5 - uv[:, 0],
+                               cam.height - 0.5 - uv[:, 1]])  # original pixels = prepared ones (scale 1)
+    assert inset.min() >= 2.0, inset.min()
 
 
 def test_cli_writes_pose_picture_and_cache_and_reuses_it(scene, tmp_path):
