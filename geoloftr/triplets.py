@@ -44,6 +44,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+from rich.console import Console
 
 from martian_cli.errors import UserError
 from martian_cli.fileio import Manifest, atomic_path, parse_shard, read_json
@@ -486,6 +487,9 @@ def _write_array(zf: zipfile.ZipFile, name: str, arr: np.ndarray) -> None:
         np.lib.format.write_array(fh, np.asanyarray(arr), allow_pickle=False)
 
 
+_console = Console(stderr=True)  # resume notices, beside the progress bar
+
+
 def _check_resume(out: Path, meta: dict) -> set[str]:
     """Parts already made (by any shard); refuse to mix triplets of other settings into `out`."""
     path = out / "manifest.json"
@@ -497,7 +501,50 @@ def _check_resume(out: Path, meta: dict) -> set[str]:
     old = read_json(path)
     if old.get("meta") != meta:
         raise UserError(f"{out}: holds triplets made with other settings; use a new --out or the same options")
-    return set(old.get("items", {}))
+    done = set()
+    for key, item in old.get("items", {}).items():
+        problem = _part_problem(out, item)
+        if problem is None:
+            done.add(key)
+        else:  # the manifest is not trusted: a part it lists that does not read is made again
+            file = item.get("file", key) if isinstance(item, dict) else key
+            _console.print(f"{out / file}: {problem}; not counted as done, so it is made again",
+                           highlight=False, soft_wrap=True, markup=False)
+    return done
+
+
+def _part_names(item: dict) -> set[str]:
+    """The zip members a manifest entry says its part file holds."""
+    names = set()
+    for t, entry in enumerate(item["triplets"]):
+        names |= {f"t{t:03d}/{n}.npy" for n in WINDOW_ARRAYS}
+        names |= {f"query/{entry['query']}/{n}.npy" for n in QUERY_ARRAYS}
+    return names
+
+
+def _part_problem(out: Path, item) -> str | None:
+    """Why a part the manifest lists is not whole (None: it is): missing, not a readable zip directory,
+    members past the end of the file, or arrays the manifest lists but the file lacks. Cheap: reads the
+    zip directory only (testzip, which decompresses everything, is too slow for GB parts)."""
+    try:
+        path = out / item["file"]
+        need = _part_names(item)
+    except (KeyError, TypeError):
+        return "listed in manifest.json without its file and triplets"
+    if not path.is_file():
+        return "missing"
+    try:
+        size = path.stat().st_size
+        with zipfile.ZipFile(path) as zf:
+            infos = zf.infolist()
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile):
+        return "truncated or damaged (its zip directory does not read)"
+    if any(i.header_offset + i.compress_size > size for i in infos):
+        return "truncated (members run past the end of the file)"
+    lacking = need - {i.filename for i in infos}
+    if lacking:
+        return f"lacks {len(lacking)} of the arrays manifest.json lists (e.g. {min(lacking)})"
+    return None
 
 
 # ------------------------------------------------------------------------------------- reading
@@ -536,9 +583,19 @@ class TripletDataset(torch.utils.data.Dataset):
 
     def arrays(self, i: int) -> dict[str, np.ndarray]:
         e = self.entries[i]
-        with np.load(self.folder / e["file"]) as z:
-            return ({n: z[f"query/{e['query']}/{n}"] for n in QUERY_ARRAYS}
-                    | {n: z[f"t{e['slot']:03d}/{n}"] for n in WINDOW_ARRAYS})
+        path = self.folder / e["file"]
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                return ({n: z[f"query/{e['query']}/{n}"] for n in QUERY_ARRAYS}
+                        | {n: z[f"t{e['slot']:03d}/{n}"] for n in WINDOW_ARRAYS})
+        except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile, zlib.error) as err:
+            if isinstance(err, FileNotFoundError):
+                raise UserError(f"{path}: triplet part missing; rerun `mars-mbl make-triplets` with the same "
+                                "options to make it again") from None
+            kind = type(err).__name__ if type(err).__module__ == "builtins" else \
+                f"{type(err).__module__}.{type(err).__name__}"
+            raise UserError(f"{path}: triplet part truncated or damaged ({kind}); delete it and rerun "
+                            "`mars-mbl make-triplets` with the same options to make it again") from None
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         a = self.arrays(i)

@@ -20,6 +20,7 @@ from typer.testing import CliRunner
 from geoloftr import triplets as tp
 from geoloftr import warp
 from geoloftr.supervision import coarse_matches
+from martian_cli.errors import UserError
 from martian_cli.fileio import write_json
 from martian_cli.frames import Grid, PinholeCamera, rotation_from_ypr
 from martian_cli.geotiff import write_geotiff
@@ -426,3 +427,66 @@ def test_shard_auto_out_of_range_is_refused(tmp_path, monkeypatch, env):
     res = run_cli("--renders", tmp_path, "--out", tmp_path / "t", "--shard", "auto")
     assert res.exit_code == 2 and "--shard auto" in res.output, res.output
     assert len(res.output.strip().splitlines()) == 1 and not (tmp_path / "t").exists()
+
+
+def _damage_part(path, how):
+    """A part file as a full disk, a partial copy or a bad disk leaves it."""
+    import zipfile
+
+    data = path.read_bytes()
+    if how == "truncated":
+        path.write_bytes(data[: len(data) // 2])
+    elif how == "missing":
+        path.unlink()
+    elif how == "junk":
+        path.write_bytes(b"not a zip at all")
+    elif how == "lacks-arrays":  # a readable zip without one of the arrays the manifest lists
+        with zipfile.ZipFile(path) as zf:
+            members = {n: zf.read(n) for n in zf.namelist()}
+        with zipfile.ZipFile(path, "w") as zf:
+            for n, b in members.items():
+                if n != "t001/image1.npy":
+                    zf.writestr(n, b)
+    elif how == "bit-flipped":  # the zip directory reads; a member's compressed bytes do not
+        with zipfile.ZipFile(path) as zf:
+            info = zf.getinfo("t000/image1.npy")
+        start = info.header_offset + 30 + len(info.filename.encode()) + len(info.extra)
+        flipped = bytearray(data)
+        for k in range(start + 8, start + 8 + 64):
+            flipped[k] ^= 0x5A
+        path.write_bytes(bytes(flipped))
+
+
+@pytest.mark.parametrize("how", ["truncated", "missing", "junk", "lacks-arrays"])
+def test_resume_remakes_a_damaged_part_the_manifest_lists(renders, made, tmp_path, how):
+    import shutil
+
+    out = tmp_path / "t"
+    shutil.copytree(made, out)
+    _damage_part(out / "parts" / "part-000001.npz", how)
+    res = run_cli("--renders", renders, "--out", out, *BASE)
+    assert res.exit_code == 0, res.output
+    assert "part-000001.npz" in res.output and "made again" in res.output, res.output
+    assert "in 1 parts" in res.output  # that part only
+    (_, a), (_, b) = all_arrays(made), all_arrays(out)
+    assert len(a) == len(b) == 18
+    for x, y in zip(a, b, strict=True):
+        for n in tp.ARRAY_NAMES:
+            np.testing.assert_array_equal(x[n], y[n])
+
+
+@pytest.mark.parametrize("how", ["truncated", "bit-flipped", "lacks-arrays"])
+def test_reading_a_damaged_part_is_one_line_naming_it(made, tmp_path, how):
+    import shutil
+
+    out = tmp_path / "t"
+    shutil.copytree(made, out)
+    _damage_part(out / "parts" / "part-000000.npz", how)
+    ds = tp.TripletDataset(out, "all")
+    slot = 1 if how == "lacks-arrays" else 0
+    with pytest.raises(UserError, match="part-000000.npz") as err:
+        ds[slot]
+    assert "make-triplets" in str(err.value) and "\n" not in str(err.value)
+    res = run_cli("--inspect", out, "--index", slot, "--out", tmp_path / "i.png")
+    assert res.exit_code == 2 and "part-000000.npz" in res.output, res.output
+    assert len(res.output.strip().splitlines()) == 1 and not (tmp_path / "i.png").exists()
