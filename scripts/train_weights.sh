@@ -9,7 +9,7 @@ MM=${MM:-.venv/bin/mars-mbl}
 PY=${PY:-.venv/bin/python}
 OUT=${OUT:-work-data/train12}
 JOBS=${JOBS:-2}
-STEPS=${STEPS:-500}
+STEPS=${STEPS:-300}
 STAGE=${1:-all}
 SITES=$($PY -c "import tomllib; d = tomllib.load(open('configs/train_sites.toml', 'rb'))
 for s in d['site']: print(s['seed'], d['size_m'], s['craters'], s['rocks'], s['sand'], s['relief'])")
