@@ -132,19 +132,6 @@ CONFIGS: dict[str, ModelConfig] = {
         fine_nhead=4,
         pos_enc_bug_fix=True,
     ),
-    # `compact` with the pretrained ALIKED-n16 image branch (frozen): what 2 CPU cores can train (issue 12).
-    "aliked": ModelConfig(
-        name="aliked",
-        backbone="aliked",
-        initial_dim=64,
-        block_dims=(64, 96, 128),
-        coarse_d=128,
-        coarse_nhead=4,
-        coarse_layers=2,
-        fine_d=64,
-        fine_nhead=4,
-        pos_enc_bug_fix=True,
-    ),
     # For tests and smoke runs: small enough for 64x64 images in milliseconds.
     "tiny": ModelConfig(
         name="tiny",
@@ -160,6 +147,10 @@ CONFIGS: dict[str, ModelConfig] = {
         pos_enc_bug_fix=True,
     ),
 }
+
+
+# `compact` with the pretrained ALIKED-n16 image branch (frozen): what 2 CPU cores can train (issue 12).
+CONFIGS["aliked"] = dataclasses.replace(CONFIGS["compact"], name="aliked", backbone="aliked")
 
 
 def get_config(name: str, **overrides) -> ModelConfig:
