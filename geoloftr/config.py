@@ -62,6 +62,9 @@ class ModelConfig:
     # Training: share of coarse candidates sent to the fine stage, at least this many ground truth ones.
     train_coarse_percent: float = 0.3
     train_pad_num_gt_min: int = 200
+    # Geo-LoFTR's mergers: False replaces the map features (the paper); True adds them through a gate
+    # that starts at 0 (geoloftr.model.GeoMerger), for a Geo-LoFTR made from a trained LoFTR.
+    merger_residual: bool = False
     # The public LoFTR weights were trained with the original (slightly wrong) sine frequencies.
     pos_enc_bug_fix: bool = False
 
@@ -150,7 +153,7 @@ CONFIGS: dict[str, ModelConfig] = {
 
 
 # `compact` with the pretrained ALIKED-n16 image branch (frozen): what 2 CPU cores can train (issue 12).
-CONFIGS["aliked"] = dataclasses.replace(CONFIGS["compact"], name="aliked", backbone="aliked")
+CONFIGS["aliked"] = dataclasses.replace(CONFIGS["compact"], name="aliked", backbone="aliked", merger_residual=True)
 
 
 def get_config(name: str, **overrides) -> ModelConfig:

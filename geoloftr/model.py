@@ -76,9 +76,13 @@ def _unflatten(tokens: Tensor, hw: tuple[int, int]) -> Tensor:
 
 
 class GeoMerger(nn.Module):
-    """Merge map features with depth features: G(CrossAttn(map, depth) ++ CrossAttn(depth, map))."""
+    """Merge map features with depth features: G(CrossAttn(map, depth) ++ CrossAttn(depth, map)).
 
-    def __init__(self, d_model: int, nhead: int):
+    `residual`: map + gate * G(...) with the gate a learned scalar starting at 0, so a Geo-LoFTR made
+    from a trained LoFTR (`train --init`) starts as that LoFTR and learns how much depth to take in;
+    the paper's merger (and the public checkpoints) replace the map features by G(...)."""
+
+    def __init__(self, d_model: int, nhead: int, residual: bool = False):
         super().__init__()
         self.encoder_layer_cross_1 = LoFTREncoderLayer(d_model, nhead, "linear")  # map queries depth
         self.encoder_layer_cross_2 = LoFTREncoderLayer(d_model, nhead, "linear")  # depth queries map
@@ -91,12 +95,14 @@ class GeoMerger(nn.Module):
         for p in self.parameters():
             if p.dim() > 1:
                 nn.init.xavier_uniform_(p)
+        self.gate = nn.Parameter(torch.zeros(1)) if residual else None
 
     def forward(self, feat: Tensor, depth: Tensor, mask: Tensor | None = None) -> Tensor:
         """Tokens [B, N, d] of the map and of its depth (same cells) -> merged tokens [B, N, d]."""
         a = self.encoder_layer_cross_1(feat, depth, mask, mask)
         b = self.encoder_layer_cross_2(depth, feat, mask, mask)
-        return self.norm(self.mlp(torch.cat([a, b], dim=-1)))
+        merged = self.norm(self.mlp(torch.cat([a, b], dim=-1)))
+        return merged if self.gate is None else feat + self.gate * merged
 
 
 class LoFTR(nn.Module):
@@ -220,8 +226,8 @@ class GeoLoFTR(LoFTR):
     def __init__(self, config: ModelConfig, pretrained: bool = True):
         super().__init__(config, pretrained)
         self.backbone_depth = ResNetFPN_8_2(config.kornia_dict()["resnetfpn"])
-        self.geo_merger_coarse = GeoMerger(config.coarse_d, config.coarse_nhead)
-        self.geo_merger_fine = GeoMerger(config.fine_d, config.fine_nhead)
+        self.geo_merger_coarse = GeoMerger(config.coarse_d, config.coarse_nhead, config.merger_residual)
+        self.geo_merger_fine = GeoMerger(config.fine_d, config.fine_nhead, config.merger_residual)
 
     def encode_map(self, image: Tensor, depth: Tensor | None = None, mask: Tensor | None = None) -> dict[str, Tensor]:
         """Map side: both backbones, coarse merger on position-encoded features, fine merger on 1/2 features."""

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Rebuild the shipped Geo-LoFTR / LoFTR weights (issue 12) with one command. Every step resumes where it
 # stopped (sites are kept, renders and triplets skip what their manifests list, training takes --resume).
-#   sites | renders | triplets | train | val | all (default: all, in that order)
+#   sites | renders | triplets | train | ship | all (default: all, in that order)
 # Override from the environment: OUT (work folder), JOBS (parallel shards, default 2), STEPS.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -9,7 +9,7 @@ MM=${MM:-.venv/bin/mars-mbl}
 PY=${PY:-.venv/bin/python}
 OUT=${OUT:-work-data/train12}
 JOBS=${JOBS:-2}
-STEPS=${STEPS:-300}
+STEPS=${STEPS:-100}
 STAGE=${1:-all}
 SITES=$($PY -c "import tomllib; d = tomllib.load(open('configs/train_sites.toml', 'rb'))
 for s in d['site']: print(s['seed'], d['size_m'], s['craters'], s['rocks'], s['sand'], s['relief'])")
@@ -42,17 +42,28 @@ if want triplets; then  # 320x240 triplets, each query with 8 maps spread over t
   shards triplets $MM make-triplets "${RENDERS[@]}" --out "$OUT/triplets" --size 320x240 --windows-per-query 1 \
     --min-overlap 0.3 --maps-per-query 8 --val-fraction 0.05 --seed 0
 fi
-train() {  # MODEL CONFIG RUN: one thread each, so the runs share the CPU side by side; resumes
+train() {  # MODEL CONFIG RUN OPTION...: one thread each, so runs share the CPU side by side; resumes
   local resume=""; [ -f "$3/last.pt" ] && resume="--resume"
-  OMP_NUM_THREADS=1 $MM train --model "$1" --config "$2" --triplets "$OUT/triplets" --out "$3" --steps "$STEPS" \
-    --batch 4 --lr 6e-4 --val-every 50 --val-max 48 --ckpt-every 25 --seed 0 $resume > "$OUT/logs/train-$(basename "$3").log" 2>&1
+  OMP_NUM_THREADS=1 $MM train --model "$1" --config "$2" --triplets "$OUT/triplets" --out "$3" --batch 4 \
+    --val-every 50 --val-max 48 --ckpt-every 25 --seed 0 "${@:4}" $resume > "$OUT/logs/train-$(basename "$3").log" 2>&1
 }
+R=$OUT/runs
 if want train; then
-  # the paper's ablation (Geo-LoFTR vs LoFTR: same data, recipe, steps and seed) on the pretrained ALIKED
-  # image branch, and beside it Geo-LoFTR with the ResNet-FPN from scratch, to compare backbones at
-  # equal CPU time (metrics.csv: s_per_step)
-  train geoloftr aliked "$OUT/runs/geoloftr-aliked" &
-  train loftr aliked "$OUT/runs/loftr-aliked" &
-  train geoloftr compact "$OUT/runs/geoloftr-compact" &
+  # 1. LoFTR on the pretrained ALIKED image branch (300-step schedule, stopped at 100 for the CPU budget),
+  #    and beside it, for the backbone comparison at equal CPU time, Geo-LoFTR from scratch on the
+  #    ALIKED branch and on the ResNet-FPN (stopped early: docs/models.md)
+  train loftr aliked "$R/loftr-aliked" --steps 300 --lr 6e-4 --stop-at 100 &
+  train geoloftr aliked "$R/geoloftr-aliked-scratch" --steps 300 --lr 6e-4 --stop-at 50 &
+  train geoloftr compact "$R/geoloftr-compact" --steps 300 --lr 6e-4 --stop-at 25 &
   wait
+  # 2. the paper's ablation: Geo-LoFTR and LoFTR fine-tuned from that LoFTR with the same data, recipe,
+  #    steps and seed (Geo-LoFTR's gated mergers start closed, so it starts as the LoFTR)
+  init=$R/loftr-aliked/last.pt
+  train geoloftr aliked "$R/geoloftr-ft" --init "$init" --steps "$STEPS" --lr 3e-4 --warmup 5 &
+  train loftr aliked "$R/loftr-ft" --init "$init" --steps "$STEPS" --lr 3e-4 --warmup 5 &
+  wait
+fi
+if want ship; then  # the best validation checkpoints, model only
+  cp "$R/geoloftr-ft/best.pt" geoloftr/weights/geoloftr_aliked.pt
+  cp "$R/loftr-ft/best.pt" geoloftr/weights/loftr_aliked.pt
 fi

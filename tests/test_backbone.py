@@ -59,3 +59,19 @@ def test_weights_of_another_backbone_do_not_fit():
     resnet = build_model("geoloftr", get_config("compact"), pretrained=False)
     with pytest.raises(UserError, match="does not fit GeoLoFTR\\(aliked\\)"):
         load_weights(build_model("geoloftr", get_config("aliked")), resnet.state_dict())
+
+
+def test_a_geoloftr_made_from_a_loftr_starts_as_that_loftr():
+    """The gated residual mergers (config aliked) start closed: depth changes nothing until trained."""
+    from geoloftr.checkpoints import load_weights
+
+    loftr = build_model("loftr", get_config("aliked")).eval()
+    geo = build_model("geoloftr", get_config("aliked"), pretrained=False)
+    left = load_weights(geo, loftr.state_dict())
+    assert left and all(k.startswith(("backbone_depth.", "geo_merger_")) for k in left)
+    geo.eval()
+    x, d = torch.rand(1, 1, 48, 64), torch.rand(1, 1, 48, 64)
+    with torch.no_grad():
+        for key in ("coarse", "fine"):
+            torch.testing.assert_close(geo.encode_map(x, d)[key], loftr.encode_map(x)[key])
+    assert not get_config("full").merger_residual  # the paper's mergers, as the public checkpoints
