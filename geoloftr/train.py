@@ -405,6 +405,10 @@ def _run(cfg: TrainConfig, ckpt: dict | None, out: Path, d: _Dist, train_set, va
         console.print(f"{cfg.model} ({cfg.config}, {n_params / 1e6:.2f} M parameters) on {d.device} x {d.world}: "
                       f"{len(train_set)} train / {len(val_set)} val triplets, steps {step} -> {cfg.steps}")
 
+    def model_extra(metrics: dict) -> dict:
+        # the size it trained at: localize resizes to it (the scale the model knows)
+        return {"metrics": metrics, "step": step, "input_size": list(train_set.dataset.meta.get("size", []))}
+
     def save(path: Path, with_state: bool, metrics: dict) -> None:
         rng = [_rng_state(d.device)]
         if d.world > 1:
@@ -412,8 +416,7 @@ def _run(cfg: TrainConfig, ckpt: dict | None, out: Path, d: _Dist, train_set, va
             dist.all_gather_object(rng, _rng_state(d.device))
         if not d.main:
             return
-        # the size it trained at: localize resizes to it (the scale the model knows)
-        extra = {"metrics": metrics, "step": step, "input_size": list(train_set.dataset.meta.get("size", []))}
+        extra = model_extra(metrics)
         if with_state:
             extra["train"] = {
                 "config": dataclasses.asdict(cfg), "step": step, "best_precision_3px": best,
@@ -475,7 +478,7 @@ def _run(cfg: TrainConfig, ckpt: dict | None, out: Path, d: _Dist, train_set, va
                     row.update(metrics)
                     if metrics["val_precision_3px"] > best:
                         best = metrics["val_precision_3px"]
-                        save_checkpoint(out / "best.pt", model, cfg.config, {"metrics": metrics, "step": step})
+                        save_checkpoint(out / "best.pt", model, cfg.config, model_extra(metrics))
                 if d.world > 1:
                     dist.barrier()
             if log is not None:

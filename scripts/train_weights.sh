@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Rebuild the shipped Geo-LoFTR / LoFTR weights (issue 12) with one command. Every step resumes where it
 # stopped (sites are kept, renders and triplets skip what their manifests list, training takes --resume).
-#   sites | renders | triplets | train | ship | all (default: all, in that order)
+#   sites | renders | triplets | train | ship | all (default: all, in that order); relit: issue 7's variant
 # Override from the environment: OUT (work folder), JOBS (parallel shards, default 2), STEPS.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -62,6 +62,13 @@ if want train; then
   train geoloftr aliked "$R/geoloftr-ft" --init "$init" --steps "$STEPS" --lr 3e-4 --warmup 5 &
   train loftr aliked "$R/loftr-ft" --init "$init" --steps "$STEPS" --lr 3e-4 --warmup 5 &
   wait
+fi
+if [ "$STAGE" = relit ]; then  # issue 7's variant: Geo-LoFTR fine-tuned on I_B relit to each query's sun
+  shards triplets-relit $MM make-triplets "${RENDERS[@]}" --out "$OUT/triplets-relit" --size 320x240 \
+    --windows-per-query 1 --min-overlap 0.3 --maps-per-query 8 --val-fraction 0.05 --seed 0 --relight
+  OMP_NUM_THREADS=1 $MM train --model geoloftr --config aliked --triplets "$OUT/triplets-relit" \
+    --out "$R/geoloftr-relit" --init "$R/loftr-aliked/last.pt" --steps "$STEPS" --lr 3e-4 --warmup 5 --batch 4 \
+    --val-every 50 --val-max 48 --ckpt-every 25 --seed 0
 fi
 if want ship; then  # the best validation checkpoints, model only
   cp "$R/geoloftr-ft/best.pt" geoloftr/weights/geoloftr_aliked.pt

@@ -20,9 +20,11 @@ def shipped_weights() -> list[Path]:
     return sorted(p for root in roots if root.is_dir() for p in root.glob("*.pt"))
 
 
-# SIFT stays the default while the shipped Geo-LoFTR is the short CPU-trained compact model: on the
-# benchmark renders it localizes fewer queries than SIFT (docs/results.md, docs/models.md). Switch this
-# to "geoloftr" when weights trained at the paper's scale ship.
+# SIFT stays the default (issue 12, docs/results.md): the Geo-LoFTR trained across the suns on this
+# project's CPU budget localizes at the query's own sun (4 of 8 within 1 m) and not once the sun has moved
+# 45 deg or more, where SIFT also fails; DISK+LightGlue (with --relight when the flight's sun is known) is
+# the robust choice there, at several times SIFT's cost, so it is recommended rather than made the default.
+# Switch this to "geoloftr" when weights that win under a moved sun ship.
 DEFAULT_MATCHER = "sift"
 
 
