@@ -43,7 +43,9 @@ def shipped_checkpoint(kind: str) -> Path | None:
 
 def load_matcher_model(kind: str, path: Path):
     """Our checkpoint (with its own config), or a public LoFTR / Geo-LoFTR release (the `full` config);
-    returns the model and the long side it trained at (640 where the file does not say)."""
+    returns the model and the long side it trained at (recorded for reference: localize runs every
+    matcher at `Matcher.long_side`; measured on benchmark queries, the 320x240-trained weights localize
+    better at 640 px than at their training size, docs/models.md)."""
     import torch
 
     from geoloftr.checkpoints import FORMAT, load_model, load_weights, state_dict_from_file
@@ -75,7 +77,7 @@ class LoftrMatcher(Matcher):
             raise UserError(f"no shipped {kind} weights (geoloftr/weights/*.pt); pass --weights CHECKPOINT "
                             "or use --matcher sift")
         self.device = device or torch_device()
-        model, self.long_side = load_matcher_model(kind, path)
+        model, self.input_size = load_matcher_model(kind, path)
         self.model = model.to(self.device)
         self.weights = str(path)
         self._sha = _sha256(path)
