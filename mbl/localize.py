@@ -49,8 +49,7 @@ class LocalizeConfig:
     search_size_m: float = 1000.0  # side of the square search area around a prior
     window_width_px: int = 1024  # map window width in map pixels; height follows the query aspect
     window_overlap: float = 0.10
-    resize_long_side: int | None = None  # query and windows are resized to this long side before matching;
-    # None: the matcher's own (640 px, or the size a learned model trained at)
+    resize_long_side: int = 640  # query and windows are resized to this long side before matching
     max_invalid_elevation: float = 0.10  # skip windows with at least this fraction of NaN elevation
     max_shadow: float = 0.60  # skip windows with at least this fraction of shadow pixels
     shadow_intensity: int = 5  # 8-bit intensity at or below which a pixel is shadow
@@ -308,7 +307,6 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
         m = matcher
     else:
         m = make_matcher(matcher or default_matcher(), None if weights is None else str(weights))
-    cfg = replace(cfg, resize_long_side=cfg.resize_long_side or m.long_side)
     store = cache if isinstance(cache, FeatureCache) or cache is None else FeatureCache(cache)
     if cfg.per_pair:
         store = None

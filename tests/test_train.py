@@ -164,12 +164,10 @@ def test_cli_writes_checkpoints_localize_loads(triplets, tmp_path):
     assert load_model(run / "last.pt", "loftr").config.name == "tiny"
     assert load_model(run / "best.pt", "loftr").kind == "loftr"
     from geoloftr.checkpoints import read_checkpoint
-    from mbl.matchers.loftr import LoftrMatcher
 
     size = TripletDataset(triplets, "all").meta["size"]
     for name in ("best.pt", "last.pt"):  # the size the model trained at travels with it
         assert read_checkpoint(run / name)["extra"]["input_size"] == size
-    assert LoftrMatcher("loftr", run / "best.pt").input_size == max(size)
     with open(run / "metrics.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     assert [r["step"] for r in rows] == ["1", "2", "3", "4"]

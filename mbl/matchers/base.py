@@ -46,7 +46,6 @@ class Matcher:
     name: str = ""
     uses_depth: bool = False  # True when window features depend on the window's depth
     weights: str | None = None  # what the output reports as the weights used
-    long_side: int = 640  # localize resizes the query and map windows to this long side (pixels)
 
     def identity(self) -> str:
         """Everything the window features depend on besides the window itself (for the cache key)."""

@@ -42,10 +42,7 @@ def shipped_checkpoint(kind: str) -> Path | None:
 
 
 def load_matcher_model(kind: str, path: Path):
-    """Our checkpoint (with its own config), or a public LoFTR / Geo-LoFTR release (the `full` config);
-    returns the model and the long side it trained at (recorded for reference: localize runs every
-    matcher at `Matcher.long_side`; measured on benchmark queries, the 320x240-trained weights localize
-    better at 640 px than at their training size, docs/models.md)."""
+    """Our checkpoint (with its own config), or a public LoFTR / Geo-LoFTR release (the `full` config)."""
     import torch
 
     from geoloftr.checkpoints import FORMAT, load_model, load_weights, state_dict_from_file
@@ -57,11 +54,10 @@ def load_matcher_model(kind: str, path: Path):
     except Exception:  # not ours: state_dict_from_file below says what is wrong with the file
         ckpt = None
     if isinstance(ckpt, dict) and ckpt.get("format") == FORMAT:
-        size = (ckpt.get("extra") or {}).get("input_size") or [640]
-        return load_model(path, kind), int(max(size))
+        return load_model(path, kind)
     model = build_model(kind, get_config("full"), pretrained=False)
     load_weights(model, state_dict_from_file(path), allow_loftr_init=False)
-    return model.eval(), 640
+    return model.eval()
 
 
 class LoftrMatcher(Matcher):
@@ -77,8 +73,7 @@ class LoftrMatcher(Matcher):
             raise UserError(f"no shipped {kind} weights (geoloftr/weights/*.pt); pass --weights CHECKPOINT "
                             "or use --matcher sift")
         self.device = device or torch_device()
-        model, self.input_size = load_matcher_model(kind, path)
-        self.model = model.to(self.device)
+        self.model = load_matcher_model(kind, path).to(self.device)
         self.weights = str(path)
         self._sha = _sha256(path)
         self._torch = torch
