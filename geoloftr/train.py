@@ -76,6 +76,10 @@ class TrainConfig:
     # from nothing in a fine-tune's few steps (Adam moves a weight about lr per step, so a gate at lr 3e-4
     # opens by 0.03 in 100 steps); their gates are also kept out of weight decay
     geo_lr_scale: float = 1.0
+    # fraction of training map windows shown to Geo-LoFTR by their depth alone (image blanked): the
+    # gated mergers of a Geo-LoFTR made from a LoFTR otherwise stay closed where cells are matched, as
+    # the image already explains the training loss; a blank map image forces matching through depth
+    map_image_dropout: float = 0.0
     weight_decay: float = 0.1
     warmup: int | None = None  # linear warm-up steps; None: min(1875, steps // 20)
     decay: str = "cosine"  # 'cosine' (to 0 at the last step) or 'step' (x0.5 at the public milestones)
@@ -100,6 +104,10 @@ class TrainConfig:
             raise UserError(f"--lr {self.lr}: must be a positive number")
         if not self.geo_lr_scale > 0 or not math.isfinite(self.geo_lr_scale):
             raise UserError(f"--geo-lr-scale {self.geo_lr_scale}: must be a positive number")
+        if not 0.0 <= self.map_image_dropout < 1.0:
+            raise UserError(f"--map-image-dropout {self.map_image_dropout}: must lie in [0, 1)")
+        if self.map_image_dropout and self.model != "geoloftr":
+            raise UserError("--map-image-dropout needs --model geoloftr: LoFTR has no depth to match through")
         if self.weight_decay < 0 or self.clip <= 0:
             raise UserError("--weight-decay must be >= 0 and --clip > 0")
         if self.warmup is not None and self.warmup < 0:
@@ -133,6 +141,16 @@ def param_groups(model: torch.nn.Module, cfg: TrainConfig) -> list[dict]:
     scaled = cfg.lr * cfg.geo_lr_scale
     groups = [{"params": rest}, {"params": geo, "lr": scaled}]
     return groups + ([{"params": gates, "lr": scaled, "weight_decay": 0.0}] if gates else [])
+
+
+def drop_map_images(batch: dict, fraction: float) -> dict:
+    """The batch with each map window's image blanked (zeros) with probability `fraction`, its depth
+    kept; draws from torch's global RNG, which a resumed run restores."""
+    if fraction <= 0:
+        return batch
+    image1 = batch["image1"]
+    drop = torch.rand(image1.shape[0], device=image1.device) < fraction
+    return {**batch, "image1": torch.where(drop.view(-1, *[1] * (image1.dim() - 1)), torch.zeros_like(image1), image1)}
 
 
 def lr_factor(step: int, cfg: TrainConfig) -> float:
@@ -465,7 +483,7 @@ def _run(cfg: TrainConfig, ckpt: dict | None, out: Path, d: _Dist, train_set, va
             except StopIteration:
                 batches = None
                 continue
-            batch = _to(batch, d.device)
+            batch = drop_map_images(_to(batch, d.device), cfg.map_image_dropout)
             gt = supervise(batch)
             with amp_ctx():
                 result = net({**batch, **gt})

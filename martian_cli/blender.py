@@ -12,8 +12,10 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import signal
 import sys
 import tempfile
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -71,6 +73,24 @@ def _quiet():
         os.dup2(saved[1], 2)
         for fd in (*saved, null):
             os.close(fd)
+
+
+@contextlib.contextmanager
+def _interrupt_after_frame():
+    """Ctrl-C during a frame stops the command when the frame ends. Blender runs Cycles through its own
+    Python callbacks, which catch a KeyboardInterrupt raised inside them and render on to exit 0; so
+    SIGINT only marks the frame here, and the frame's end raises it."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    hits = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: hits.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if hits:
+        raise KeyboardInterrupt
 
 
 @dataclass(frozen=True)
@@ -357,7 +377,7 @@ class BlenderScene:
         sc.render.resolution_x, sc.render.resolution_y = int(width), int(height)
         path = Path(self._workdir.name) / "frame.exr"
         sc.render.filepath = str(path)
-        with _quiet():
+        with _interrupt_after_frame(), _quiet():
             self.bpy.ops.render.render(write_still=True)
         passes = _read_exr(path)
         path.unlink()

@@ -155,3 +155,23 @@ def test_an_older_scene_refuses_to_render(scene):
     BlenderScene(RenderSettings(samples=1, device="cpu"))
     with pytest.raises(RuntimeError, match="replaced"):
         scene.set_sun(10.0, 0.0, 590.0)
+
+
+def test_ctrl_c_during_a_frame_stops_at_its_end(scene):
+    """Blender swallows a KeyboardInterrupt raised inside its render callbacks; ours must surface."""
+    import os
+    import signal
+
+    import bpy
+
+    def press_ctrl_c(*_):
+        os.kill(os.getpid(), signal.SIGINT)
+
+    bpy.app.handlers.render_pre.append(press_ctrl_c)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            scene.render_ortho(0.0, 0.0, 50.0, 32, 32, 0.5, 200.0)
+    finally:
+        bpy.app.handlers.render_pre.remove(press_ctrl_c)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # Python's own handler is back
+    assert scene.render_ortho(0.0, 0.0, 50.0, 32, 32, 0.5, 200.0).depth.shape == (32, 32)
