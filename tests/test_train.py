@@ -26,7 +26,7 @@ from geoloftr.augment import augment, seed_for
 from geoloftr.checkpoints import load_model, read_checkpoint, save_checkpoint
 from geoloftr.config import get_config
 from geoloftr.model import build_model, coarse_cell_pixels
-from geoloftr.train import TrainConfig, evaluate, lr_factor, param_groups, train
+from geoloftr.train import TrainConfig, drop_map_images, evaluate, lr_factor, param_groups, train
 from geoloftr.triplets import TripletDataset, make_triplets, split_of
 from geoloftr.warp import warp_query_to_window
 from martian_cli.errors import UserError
@@ -135,6 +135,18 @@ def test_geo_lr_scale_speeds_up_the_depth_branch_and_mergers_only():
     assert len(param_groups(loftr, cfg)) == 1
 
 
+def test_map_image_dropout_blanks_whole_map_images_and_keeps_their_depth():
+    torch.manual_seed(0)
+    batch = {"image0": torch.rand(64, 1, 8, 8), "image1": torch.rand(64, 1, 8, 8) + 0.1,
+             "depth1": torch.rand(64, 1, 8, 8)}
+    out = drop_map_images(batch, 0.5)
+    blank = out["image1"].flatten(1).amax(1) == 0
+    assert 16 < int(blank.sum()) < 48  # about half, each image wholly blank or untouched
+    assert torch.equal(out["image1"][~blank], batch["image1"][~blank])
+    assert out["depth1"] is batch["depth1"] and out["image0"] is batch["image0"]
+    assert drop_map_images(batch, 0.0) is batch
+
+
 def test_augment_is_deterministic_and_bounded():
     img = torch.rand(1, 32, 32, generator=torch.Generator().manual_seed(0))
     a, b = augment(img, seed_for(0, 1, 2)), augment(img, seed_for(0, 1, 2))
@@ -228,6 +240,8 @@ def _cli(args: list[str]):
     (["--model", "superglue"], "--model 'superglue'"),
     (["--val-fraction", "1.5"], "--val-fraction 1.5"),
     (["--geo-lr-scale", "0"], "--geo-lr-scale 0.0: must be a positive number"),
+    (["--map-image-dropout", "1"], "--map-image-dropout 1.0: must lie in [0, 1)"),
+    (["--model", "loftr", "--map-image-dropout", "0.5"], "needs --model geoloftr"),
 ])
 def test_bad_options(triplets, tmp_path, extra, message):
     res = _cli(["--triplets", str(triplets), "--out", str(tmp_path / "r"), *extra])
