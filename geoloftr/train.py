@@ -80,6 +80,9 @@ class TrainConfig:
     # gated mergers of a Geo-LoFTR made from a LoFTR otherwise stay closed where cells are matched, as
     # the image already explains the training loss; a blank map image forces matching through depth
     map_image_dropout: float = 0.0
+    # peak rate of the mergers' scalar gates (None: the depth branch's): a gate that starts closed must
+    # travel O(1), and Adam moves it about its rate per step
+    gate_lr: float | None = None
     weight_decay: float = 0.1
     warmup: int | None = None  # linear warm-up steps; None: min(1875, steps // 20)
     decay: str = "cosine"  # 'cosine' (to 0 at the last step) or 'step' (x0.5 at the public milestones)
@@ -104,6 +107,8 @@ class TrainConfig:
             raise UserError(f"--lr {self.lr}: must be a positive number")
         if not self.geo_lr_scale > 0 or not math.isfinite(self.geo_lr_scale):
             raise UserError(f"--geo-lr-scale {self.geo_lr_scale}: must be a positive number")
+        if self.gate_lr is not None and not (self.gate_lr > 0 and math.isfinite(self.gate_lr)):
+            raise UserError(f"--gate-lr {self.gate_lr}: must be a positive number")
         if not 0.0 <= self.map_image_dropout < 1.0:
             raise UserError(f"--map-image-dropout {self.map_image_dropout}: must lie in [0, 1)")
         if self.map_image_dropout and self.model != "geoloftr":
@@ -130,17 +135,18 @@ RUNTIME_FIELDS = ("triplets", "out", "resume", "stop_at", "workers", "progress")
 
 
 def param_groups(model: torch.nn.Module, cfg: TrainConfig) -> list[dict]:
-    """AdamW parameter groups: one, or with `geo_lr_scale` != 1 the depth branch and mergers apart at
-    that multiple of the rate (their gates without weight decay)."""
+    """AdamW parameter groups: one, or with `geo_lr_scale` != 1 or a `gate_lr` the depth branch and
+    mergers apart at that multiple of the rate, and their gates apart at `gate_lr` without weight decay."""
     named = list(model.named_parameters())
     geo = [p for n, p in named if n.startswith(GEO_PREFIXES) and not n.endswith(".gate")]
-    if cfg.geo_lr_scale == 1.0 or not geo:
+    if (cfg.geo_lr_scale == 1.0 and cfg.gate_lr is None) or not geo:
         return [{"params": [p for _, p in named]}]
     gates = [p for n, p in named if n.startswith(GEO_PREFIXES) and n.endswith(".gate")]
     rest = [p for n, p in named if not n.startswith(GEO_PREFIXES)]
     scaled = cfg.lr * cfg.geo_lr_scale
     groups = [{"params": rest}, {"params": geo, "lr": scaled}]
-    return groups + ([{"params": gates, "lr": scaled, "weight_decay": 0.0}] if gates else [])
+    gate_lr = scaled if cfg.gate_lr is None else cfg.gate_lr
+    return groups + ([{"params": gates, "lr": gate_lr, "weight_decay": 0.0}] if gates else [])
 
 
 def drop_map_images(batch: dict, fraction: float) -> dict:

@@ -133,6 +133,9 @@ def test_geo_lr_scale_speeds_up_the_depth_branch_and_mergers_only():
     assert len(param_groups(geo, TrainConfig(triplets="t", out="o"))) == 1
     loftr = build_model("loftr", get_config("tiny"), pretrained=False)
     assert len(param_groups(loftr, cfg)) == 1
+    # the gates alone at their own rate: the rest of Geo-LoFTR keeps --lr
+    gated = param_groups(geo, TrainConfig(triplets="t", out="o", lr=1e-3, gate_lr=0.05))
+    assert [g.get("lr") for g in gated] == [None, pytest.approx(1e-3), 0.05] and gated[2]["weight_decay"] == 0.0
 
 
 def test_map_image_dropout_blanks_whole_map_images_and_keeps_their_depth():
@@ -240,6 +243,7 @@ def _cli(args: list[str]):
     (["--model", "superglue"], "--model 'superglue'"),
     (["--val-fraction", "1.5"], "--val-fraction 1.5"),
     (["--geo-lr-scale", "0"], "--geo-lr-scale 0.0: must be a positive number"),
+    (["--gate-lr", "-1"], "--gate-lr -1.0: must be a positive number"),
     (["--map-image-dropout", "1"], "--map-image-dropout 1.0: must lie in [0, 1)"),
     (["--model", "loftr", "--map-image-dropout", "0.5"], "needs --model geoloftr"),
 ])

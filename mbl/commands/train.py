@@ -25,6 +25,7 @@ def register(app: typer.Typer) -> None:
         batch: int = typer.Option(4, "--batch", help="Triplets per step (per process under torchrun)."),
         lr: float = typer.Option(2e-4, "--lr", help="Peak learning rate (per step, unitless)."),
         geo_lr_scale: float = typer.Option(1.0, "--geo-lr-scale", help="Multiply --lr by this for Geo-LoFTR's depth branch and mergers (e.g. 10 when they start from scratch beside an --init LoFTR)."),
+        gate_lr: float = typer.Option(None, "--gate-lr", help="Peak learning rate of Geo-LoFTR's merger gates (scalars; default: the depth branch's rate). A closed gate opens by about this much per step."),
         map_image_dropout: float = typer.Option(0.0, "--map-image-dropout", help="Fraction (0-1) of training map windows Geo-LoFTR sees by depth alone (image blanked), so matching learns to go through depth."),
         warmup: int = typer.Option(None, "--warmup", help="Linear warm-up in steps (default: min(1875, steps/20))."),
         decay: str = typer.Option("cosine", "--decay", help="After warm-up: cosine (to 0) or step (x0.5 at 8,12,16,20,24/30 of the run)."),
@@ -49,7 +50,7 @@ def register(app: typer.Typer) -> None:
         cfg = TrainConfig(
             triplets=str(triplets), out=str(out_dir), model=model, config=config,
             init=None if init is None else str(init), steps=steps, batch=batch, lr=lr, geo_lr_scale=geo_lr_scale,
-            map_image_dropout=map_image_dropout, warmup=warmup,
+            map_image_dropout=map_image_dropout, gate_lr=gate_lr, warmup=warmup,
             decay=decay, val_every=val_every, ckpt_every=ckpt_every, val_fraction=val_fraction,
             val_max=val_max, augment=augment, seed=seed, workers=workers, resume=resume, stop_at=stop_at,
         )
