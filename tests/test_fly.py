@@ -163,17 +163,45 @@ def test_vio_drifts_its_fraction_of_a_straight_flight():
 
 def test_filter_gates_on_mahalanobis_distance_and_shrinks_on_a_fix():
     vio = VioConfig(drift=0.02)
-    f = PositionFilter([0.0, 0.0], FilterConfig(), vio.error_sigma_m)
-    f.predict([100.0, 0.0], 100.0)
+    f = PositionFilter([0.0, 0.0], FilterConfig(), vio)
+    for _ in range(20):
+        f.predict([5.0, 0.0], 5.0)
     P = f.P.copy()
-    assert np.sqrt(P[0, 0]) == pytest.approx(math.hypot(0.5, float(vio.error_sigma_m(100.0))))
+    # along track the scale bias (2 % of 100 m), across it the heading bias, each on the 0.5 m start
+    assert np.sqrt(P[0, 0]) == pytest.approx(math.sqrt(0.25 + 2.0 ** 2 + 0.02 ** 2 * 100), rel=1e-6)
+    assert np.sqrt(P[1, 1]) > 2.0
     R = f.fix_covariance(np.diag([0.01, 0.01, 0.04]))
     assert R[0, 0] == pytest.approx(0.01 + 0.25)
     assert f.innovation([130.0, 0.0], R).d2 > FilterConfig().gate_chi2  # 30 m off a 2 m prediction
     inn = f.innovation([101.0, 0.5], R)
     assert inn.d2 < FilterConfig().gate_chi2
     f.update([101.0, 0.5], R)
-    assert np.trace(f.P) < np.trace(P) and 100.0 < f.x[0] < 101.0 and f.since_m == 0.0
+    assert np.trace(f.P) < np.trace(P) and 100.0 < f.x[0] < 101.0
+
+
+def test_filter_learns_the_vio_bias_so_the_error_between_fixes_shrinks():
+    """Straight 1 km at 2 % drift, a fix every 100 m (0.3 m noise): by the last legs the prediction
+    before a fix is typically under half VIO's own 2 m per leg, and the heading bias known to a fifth."""
+    vio = VioConfig(drift=0.02)
+    d = np.arange(0.0, 1000.0 + 1e-9, 5.0)
+    xy = np.stack([d, np.zeros_like(d)], 1)
+    worst_late, biases = [], []
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        track = integrate(xy, d, vio, rng)
+        f = PositionFilter(xy[0], FilterConfig(), vio)
+        R = f.fix_covariance(np.zeros((3, 3)))
+        for k in range(1, len(d)):
+            f.predict(track.increments[k - 1], 5.0)
+            if k % 20 == 0:
+                if k >= 140:
+                    worst_late.append(float(np.hypot(*(f.x - xy[k]))))
+                z = xy[k] + rng.normal(0.0, 0.3, 2)
+                assert f.innovation(z, R).d2 < FilterConfig().gate_chi2
+                f.update(z, R)
+        biases.append(abs(f.heading_bias_rad - math.radians(track.heading_error_deg[-1])))
+    assert max(worst_late) < 2.0 and float(np.median(worst_late)) < 0.9
+    assert float(np.median(biases)) < 0.004  # rad, of up to 0.02
 
 
 # ---------------------------------------------------------------------------------- bad input

@@ -1,10 +1,16 @@
 """The navigation filter: VIO increments predict the horizontal position, map-based fixes correct it.
 
-A Kalman filter on (x, y). VIO's error is mostly a bias (scale, heading) rather than white noise, so its
-covariance does not grow as a random walk per step: since the last fix it is the VIO error model's
-RMS error over the distance flown since then (`VioConfig.error_sigma_m`, per axis, which is conservative
-by up to sqrt(2) for the bias terms), added to the covariance the fix left. A fix is gated on its
-Mahalanobis distance to the prediction before it is fused.
+VIO's error is mostly a bias (its scale and heading, `vio.py`), so the filter estimates it: a Kalman
+filter on (x, y, a, c), where a true increment is VIO's increment v corrected by a small similarity,
+
+    dp = v + a v + c perp(v),    perp(v) = (-v_y, v_x),
+
+a the scale correction (about -s) and c the heading correction (about b, radians). Between two fixes the
+position error grows with the distance flown times the bias error, and each fix measures that growth, so
+after a fix or two the filter flies on corrected odometry and its error between fixes shrinks from
+drift x distance to what the heading random walk and the noise add. The process noise is VIO's own
+model (`VioConfig`): white position noise and the heading random walk. A fix is gated on its Mahalanobis
+distance to the prediction before it is fused.
 """
 
 from __future__ import annotations
@@ -12,6 +18,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from .vio import VioConfig
 
 
 @dataclass(frozen=True)
@@ -29,22 +37,41 @@ class Innovation:
     d2: float  # Mahalanobis distance squared
 
 
+H = np.hstack([np.eye(2), np.zeros((2, 2))])  # a fix measures the position
+
+
 class PositionFilter:
-    def __init__(self, xy0, cfg: FilterConfig, vio_sigma):
-        """`vio_sigma(d)`: VIO's RMS error after d metres flown since the last fix."""
+    def __init__(self, xy0, cfg: FilterConfig, vio: VioConfig):
         self.cfg = cfg
-        self.x = np.asarray(xy0, float).copy()
-        self.P_fix = np.eye(2) * cfg.start_sigma_m ** 2  # the covariance the last fix (or the start) left
-        self.since_m = 0.0
-        self._vio_sigma = vio_sigma
+        self.vio = vio
+        self.state = np.array([*np.asarray(xy0, float)[:2], 0.0, 0.0])
+        # the bias prior: |s| and |b0| are at most the drift (vio.py), and the walk has not moved yet
+        self.cov = np.diag([cfg.start_sigma_m ** 2] * 2 + [max(vio.drift, 1e-6) ** 2] * 2)
+
+    @property
+    def x(self) -> np.ndarray:
+        """The position estimate (x, y), metres."""
+        return self.state[:2]
 
     @property
     def P(self) -> np.ndarray:
-        return self.P_fix + np.eye(2) * float(self._vio_sigma(self.since_m)) ** 2
+        """Its covariance, m^2."""
+        return self.cov[:2, :2]
+
+    @property
+    def heading_bias_rad(self) -> float:
+        """How far VIO's heading runs clockwise of the truth, as estimated (c)."""
+        return float(self.state[3])
 
     def predict(self, increment, distance_m: float) -> None:
-        self.x = self.x + np.asarray(increment, float)
-        self.since_m += float(distance_m)
+        v = np.asarray(increment, float)
+        M = np.array([[v[0], -v[1]], [v[1], v[0]]])  # d(dp)/d(a, c)
+        F = np.eye(4)
+        F[:2, 2:] = M
+        self.state = np.concatenate([self.state[:2] + v + M @ self.state[2:], self.state[2:]])
+        dd = float(distance_m)
+        q = np.array([self.vio.noise_m_per_sqrt_m ** 2 * dd] * 2 + [0.0, self.vio.walk_rad_per_sqrt_m ** 2 * dd])
+        self.cov = F @ self.cov @ F.T + np.diag(q)
 
     def fix_covariance(self, position_covariance_m2) -> np.ndarray:
         """A fix's horizontal covariance: localize's PnP covariance (x, y block) plus the floor."""
@@ -59,10 +86,8 @@ class PositionFilter:
     def update(self, z, R) -> Innovation:
         """Fuse a fix that passed the gate (check `innovation(z, R).d2 <= cfg.gate_chi2` first)."""
         inn = self.innovation(z, R)
-        P = self.P
-        K = P @ np.linalg.inv(inn.S)
-        self.x = self.x + K @ inn.nu
-        I_K = np.eye(2) - K
-        self.P_fix = I_K @ P @ I_K.T + K @ R @ K.T  # Joseph form: stays symmetric positive
-        self.since_m = 0.0
+        K = self.cov @ H.T @ np.linalg.inv(inn.S)
+        self.state = self.state + K @ inn.nu
+        I_KH = np.eye(4) - K @ H
+        self.cov = I_KH @ self.cov @ I_KH.T + K @ R @ K.T  # Joseph form: stays symmetric positive
         return inn

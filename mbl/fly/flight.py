@@ -258,7 +258,7 @@ def _localize_config(cfg: FlyConfig, grid: Grid, altitude_m: float) -> LocalizeC
 
 def _fly_loop(out: Path, renderer: SiteRenderer, map_path: Path, grid: Grid, traj: Trajectory, vio, fix_idx,
               suns: list[Sun], cfg: FlyConfig, s: Site, progress: bool) -> tuple[list[dict], list[dict]]:
-    filt = PositionFilter(traj.xy[0], cfg.filter, cfg.vio.error_sigma_m)
+    filt = PositionFilter(traj.xy[0], cfg.filter, cfg.vio)
     at_fix = {int(k): i for i, k in enumerate(fix_idx)}
     rows, fixes = [], []
     with progress_bar(progress, "status") as bar:
@@ -293,7 +293,8 @@ def _fix(out: Path, renderer: SiteRenderer, map_path: Path, grid: Grid, traj: Tr
 
     prior = [float(v) for v in filt.x]
     sigma = (np.sqrt(np.diag(filt.P)) * cfg.prior_sigmas / 3.0).tolist()  # localize searches 3 sigma
-    yaw = float((traj.yaw_deg[k] + vio.heading_error_deg[k]) % 360.0)  # VIO's heading, with its error
+    # VIO's heading, with its error, less the bias the filter has learnt
+    yaw = float((traj.yaw_deg[k] + vio.heading_error_deg[k] - np.degrees(filt.heading_bias_rad)) % 360.0)
     fix.update(prior_xy=prior, prior_sigma_m=sigma, yaw_prior_deg=yaw)
     if not _inside(grid.bounds, *prior):
         return {**fix, "status": "rejected", "reason": "localize: the estimate lies outside the map"}

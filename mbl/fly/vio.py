@@ -49,12 +49,6 @@ class VioConfig:
         # a heading random walk w adds sqrt(w^2 D^3 / 3) of cross-track error after D metres
         return self.walk_share * self.drift * math.sqrt(3.0 / WALK_REFERENCE_M)
 
-    def error_sigma_m(self, distance_m) -> np.ndarray:
-        """RMS horizontal VIO error after `distance_m` of straight flight (the filter's prior growth)."""
-        d = np.asarray(distance_m, float)
-        return np.sqrt((self.drift * d) ** 2 + self.walk_rad_per_sqrt_m ** 2 * d ** 3 / 3.0
-                       + self.noise_m_per_sqrt_m ** 2 * d)
-
 
 @dataclass(frozen=True)
 class VioTrack:
