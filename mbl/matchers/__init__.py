@@ -8,7 +8,35 @@ from martian_cli.errors import UserError
 
 from .base import Matcher, Matches
 
-MATCHERS = ("geoloftr", "loftr", "sift", "disk-lg", "aliked-lg")
+
+def _sift(name: str, weights: str | None, device) -> Matcher:
+    from .sift import SiftMatcher  # CPU only: `device` does not apply
+
+    return SiftMatcher(weights)
+
+
+def _keypoint_lightglue(name: str, weights: str | None, device) -> Matcher:
+    from .disk_lightglue import KeypointLightGlue
+
+    return KeypointLightGlue(name.split("-")[0], weights, device=device)
+
+
+def _loftr(name: str, weights: str | None, device) -> Matcher:
+    from .loftr import LoftrMatcher
+
+    return LoftrMatcher(name, weights, device=device)
+
+
+# The one table of matchers: registry name -> builder(name, weights, device). The builders import
+# lazily so that naming a matcher does not load torch or kornia.
+_BUILDERS = {
+    "geoloftr": _loftr,
+    "loftr": _loftr,
+    "sift": _sift,
+    "disk-lg": _keypoint_lightglue,
+    "aliked-lg": _keypoint_lightglue,
+}
+MATCHERS = tuple(_BUILDERS)
 
 
 def shipped_weights() -> list[Path]:
@@ -35,19 +63,9 @@ def default_matcher() -> str:
 
 def make_matcher(name: str, weights: str | None = None, device=None) -> Matcher:
     """Build a matcher by registry name; `weights` is a checkpoint path (loftr/geoloftr only)."""
-    if name == "sift":
-        from .sift import SiftMatcher  # CPU only: `device` does not apply
-
-        return SiftMatcher(weights)
-    if name in ("disk-lg", "aliked-lg"):
-        from .disk_lightglue import KeypointLightGlue
-
-        return KeypointLightGlue(name.split("-")[0], weights, device=device)
-    if name in ("loftr", "geoloftr"):
-        from .loftr import LoftrMatcher
-
-        return LoftrMatcher(name, weights, device=device)
-    raise UserError(f"unknown matcher {name!r}; choose one of {', '.join(MATCHERS)}")
+    if name not in _BUILDERS:
+        raise UserError(f"unknown matcher {name!r}; choose one of {', '.join(MATCHERS)}")
+    return _BUILDERS[name](name, weights, device)
 
 
 __all__ = ["MATCHERS", "Matcher", "Matches", "default_matcher", "make_matcher", "shipped_weights"]
