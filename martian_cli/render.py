@@ -35,7 +35,8 @@ from .frames import (
 from .geotiff import Raster, read_grid, write_geotiff
 from .progress import progress_bar
 from .realism import EXPOSURE_LEVEL, EXPOSURE_PERCENTILE, auto_gain
-from .site import Site, load_site, resample_to, sample_bilinear
+from .site import load_site, resample_to, sample_bilinear
+from .site_folder import Site
 from .sun import MEAN_IRRADIANCE_W_M2
 
 AZ_CONVENTIONS = ("compass", "martian")

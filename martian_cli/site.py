@@ -1,100 +1,22 @@
-"""A site: product DTM + orthoimage on one CRS, optional truth layers, and the default-site cache.
-
-Folder layout (`site.json` lists every file with its role):
-    dtm.tif              product DTM, float32 m, NaN no-data, ~1 m/post     (role "product")
-    ortho.tif            product orthoimage, grayscale, ~0.25 m/px          (role "product")
-    truth/surface.tif    true surface at the ortho's resolution (synthetic)  (role "truth")
-    truth/albedo.tif     true albedo, what renders use (synthetic)           (role "truth")
-Localization and the model's depth input see only products; renders and ground truth use truth.
-"""
+"""Opening sites (a folder, or the built-in default site made and cached on first use), and sampling
+and resampling their rasters. The folder layout and the `Site` handle: `site_folder`."""
 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from .errors import UserError
-from .fileio import read_json, write_json
+from .fileio import read_json
 from .frames import Grid
-from .geotiff import Raster, read_geotiff, write_geotiff
-
-SITE_FILES = {
-    "dtm": ("dtm.tif", "product"),
-    "ortho": ("ortho.tif", "product"),
-    "truth_surface": ("truth/surface.tif", "truth"),
-    "truth_albedo": ("truth/albedo.tif", "truth"),
-}
+from .geotiff import Raster
+from .site_folder import Site
+from .synth import synth_site
 
 DEFAULT_SITE_SEED = 0
 DEFAULT_SITE_SIZE_M = 512.0
-
-
-@dataclass
-class Site:
-    folder: Path
-    meta: dict = field(default_factory=dict)
-
-    @property
-    def name(self) -> str:
-        return self.meta.get("name", self.folder.name)
-
-    @property
-    def center_latlon(self) -> tuple[float, float]:
-        return float(self.meta["center_lat"]), float(self.meta["center_lon"])
-
-    def has(self, layer: str) -> bool:
-        return layer in self.meta.get("files", {})
-
-    def path(self, layer: str) -> Path:
-        return self.folder / self.meta["files"][layer]["path"]
-
-    def read(self, layer: str, window=None) -> Raster:
-        if not self.has(layer):
-            raise UserError(f"site {self.folder} has no {layer} layer")
-        return read_geotiff(self.path(layer), window)
-
-    def dtm(self) -> Raster:
-        return self.read("dtm")
-
-    def ortho(self) -> Raster:
-        return self.read("ortho")
-
-    def render_surface(self) -> Raster:
-        """What renders are made from: the true surface where the site has one, else the DTM."""
-        return self.read("truth_surface") if self.has("truth_surface") else self.dtm()
-
-    def render_albedo(self) -> Raster:
-        """The true albedo where the site has one, else the orthoimage."""
-        return self.read("truth_albedo") if self.has("truth_albedo") else self.ortho()
-
-
-def write_site(folder: str | os.PathLike, name: str, center_lat: float, center_lon: float,
-               layers: dict[str, Raster], provenance: dict, extra: dict | None = None) -> Site:
-    """Write the rasters and `site.json` (last, so a site without it is incomplete)."""
-    folder = Path(folder)
-    files = {}
-    for layer, raster in layers.items():
-        rel, role = SITE_FILES[layer]
-        write_geotiff(folder / rel, raster.data, raster.grid)
-        files[layer] = {"path": rel, "role": role, "grid": raster.grid.to_dict()}
-    dtm_grid = layers["dtm"].grid
-    xmin, ymin, xmax, ymax = dtm_grid.bounds
-    meta = {
-        "name": name,
-        "center_lat": center_lat,
-        "center_lon": center_lon,
-        "radius_m": 0.5 * max(xmax - xmin, ymax - ymin),
-        "extent_m": [xmax - xmin, ymax - ymin],
-        "crs": dtm_grid.crs.to_dict(),
-        "provenance": provenance,
-        "files": files,
-        **(extra or {}),
-    }
-    write_json(folder / "site.json", meta)
-    return Site(folder, meta)
 
 
 def load_site(folder: str | os.PathLike | None = None) -> Site:
@@ -125,8 +47,6 @@ def default_site() -> Site:
     """The built-in default site: synthetic, seed 0, 512 m; generated once and cached."""
     folder = cache_dir() / f"default-site-seed{DEFAULT_SITE_SEED}-{int(DEFAULT_SITE_SIZE_M)}m"
     if not (folder / "site.json").exists():
-        from .synth import synth_site  # generator only when needed
-
         synth_site(folder, seed=DEFAULT_SITE_SEED, size_m=DEFAULT_SITE_SIZE_M)
     return load_site(folder)
 

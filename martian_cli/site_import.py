@@ -21,7 +21,8 @@ from .errors import UserError
 from .frames import Grid, MarsCRS
 from .geotiff import Raster, read_geotiff, read_grid
 from .hirise import label_grid, product_label, read_hirise_dtm, read_hirise_ortho
-from .site import SITE_FILES, Site, resample_to, write_site
+from .site import resample_to
+from .site_folder import SITE_FILES, Site, write_site
 
 _SITE_ENTRIES = {"site.json"} | {rel.split("/")[0] for rel, _ in SITE_FILES.values()}
 

@@ -29,7 +29,7 @@ from .errors import UserError
 from .frames import MARS_RADIUS_M, Grid, MarsCRS
 from .geotiff import Raster
 from .shading import cast_shadows, shade
-from .site import Site, write_site
+from .site_folder import Site, write_site
 
 TRUTH_RES_M = 0.25
 DTM_POST_M = 1.0

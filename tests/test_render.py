@@ -25,7 +25,8 @@ from martian_cli.render import (
     render,
     sample_lattice,
 )
-from martian_cli.site import sample_bilinear, sample_pixels, write_site
+from martian_cli.site import sample_bilinear, sample_pixels
+from martian_cli.site_folder import write_site
 from mbl.cli import app
 
 LAT, LON = 18.4, 77.45

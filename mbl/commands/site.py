@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from martian_cli.site import Site
+from martian_cli.site_folder import Site
 from martian_cli.site_import import check_out_folder, import_site
 
 from .common import out, parse_floats, user_errors
