@@ -16,9 +16,10 @@ from typer.testing import CliRunner
 from martian_cli.blender import RenderSettings
 from martian_cli.errors import UserError
 from martian_cli.frames import PinholeCamera
-from mbl.bench.accuracy import RowWriter, open_results, read_rows, run_accuracy, units_of
+from mbl.bench.accuracy import open_results, run_accuracy, units_of
 from mbl.bench.experiments import get_experiment, lmst_sun
 from mbl.bench.merge import merge_results
+from mbl.bench.rows import RowWriter, read_rows
 from mbl.bench.speed import SpeedConfig, run_speed
 from mbl.cli import app
 

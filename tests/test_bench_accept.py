@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 
 from mbl.acceptance import FEATURES
 from mbl.bench.accept import calibrate, fit_logistic, lowest_threshold
-from mbl.bench.accuracy import judged, read_rows
+from mbl.bench.rows import judged, read_rows
 from mbl.cli import app
 
 

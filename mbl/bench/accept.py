@@ -30,8 +30,8 @@ from mbl.acceptance import (
     implausible,
 )
 
-from .accuracy import evidence_of, read_rows
 from .plots import display_name
+from .rows import evidence_of, read_rows
 
 TARGETS = {"strict": 0.001, "default": 0.01, "permissive": 0.05}  # share of ok poses that may be wrong
 MIN_CONFIDENCE = {"strict": 0.9, "default": 0.5, "permissive": 0.2}  # never below, whatever the rows say

@@ -15,9 +15,10 @@ from pathlib import Path
 from martian_cli.errors import UserError
 from martian_cli.fileio import atomic_path, read_json
 
-from .accuracy import describe_difference, open_results, read_rows
+from .accuracy import describe_difference, open_results
 from .experiments import get_experiment
 from .report import write_report
+from .rows import read_rows
 
 
 def merge_results(folders: list[str | os.PathLike], into: str | os.PathLike | None = None) -> dict:

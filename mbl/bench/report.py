@@ -16,6 +16,7 @@ from mbl.acceptance import WRONG_M
 
 from .experiments import AZ_LABEL, PROTOCOLS, Experiment, altitude_bins, in_bin
 from .plots import accuracy_at, accuracy_plot, cdf_plot, display_name, errors_of
+from .rows import ROW_FIELDS, read_rows
 
 
 def condition_metrics(rows: list[dict]) -> dict:
@@ -61,8 +62,6 @@ def command_of(config: dict, out: Path, experiment: str) -> str:
 def write_report(folder: Path, sources: list[Path], exp: Experiment) -> dict:
     """errors.csv, summary.md and the plots of `exp` into `folder`, from the rows of `sources`
     (the folder itself, or for an analysis such as altitude the folders of its parts)."""
-    from .accuracy import ROW_FIELDS, read_rows
-
     configs = []
     for src in sources:
         if not (src / "config.json").exists():
