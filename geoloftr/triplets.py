@@ -247,7 +247,7 @@ def footprint_polygon(cam: PinholeCamera, R: np.ndarray, C: np.ndarray, depth: n
 # ------------------------------------------------------------------------------------ sampling
 
 @dataclass
-class PreparedQuery:
+class TripletQuery:
     render: QueryRender
     image: np.ndarray  # uint8 at the triplet size
     depth: np.ndarray  # float32 at the triplet size
@@ -255,7 +255,8 @@ class PreparedQuery:
     footprint: np.ndarray  # world x, y polygon
 
 
-def prepare_query(q: QueryRender, width: int, height: int) -> PreparedQuery:
+def load_triplet_query(q: QueryRender, width: int, height: int) -> TripletQuery:
+    """A rendered query read from its files and resized to the triplet size (image, depth, camera, footprint)."""
     img = cv2.imread(str(q.image_path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise UserError(f"{q.image_path}: not a readable image; re-render it")
@@ -267,7 +268,7 @@ def prepare_query(q: QueryRender, width: int, height: int) -> PreparedQuery:
                         f"{q.camera.width}x{q.camera.height} disagree; re-render query {q.id}")
     cam = scaled_camera(q.camera, width, height)
     depth_t = quantize_depth(sample_depth(depth, width, height))
-    return PreparedQuery(q, resize_image(to_uint8(img, image_bits(img)), width, height), depth_t, cam,
+    return TripletQuery(q, resize_image(to_uint8(img, image_bits(img)), width, height), depth_t, cam,
                          footprint_polygon(cam, q.R_world_from_cam, q.center_world, depth_t))
 
 
@@ -281,7 +282,7 @@ def split_of(query_id: str, val_fraction: float) -> str:
     return "val" if h < val_fraction else "train"
 
 
-def sample_windows(pq: PreparedQuery, m: MapRender, k: int, min_overlap: float,
+def sample_windows(pq: TripletQuery, m: MapRender, k: int, min_overlap: float,
                    altitude_range: tuple[float, float], rng: np.random.Generator,
                    relit: bool = False) -> list[dict]:
     """Up to k windows of map m overlapping the query footprint by >= min_overlap, with arrays;
@@ -341,7 +342,7 @@ def window_image(m: MapRender, window, relight_to: tuple[float, float] | None = 
     return relit[row0 - r0:row0 - r0 + h_px, col0 - c0:col0 - c0 + w_px]
 
 
-def _triplet_arrays(pq: PreparedQuery, m: MapRender, window, product: np.ndarray, truth: np.ndarray,
+def _triplet_arrays(pq: TripletQuery, m: MapRender, window, product: np.ndarray, truth: np.ndarray,
                     relit: bool = False) -> dict:
     width, height = pq.camera.width, pq.camera.height
     col0, row0, w_px, h_px = window
@@ -448,7 +449,7 @@ def make_triplets(renders: str | Path | list, out: str | Path, *, size: tuple[in
     written = not_found = 0
     with progress_bar(progress, transient=False) as bar:
         task = bar.add_task("pairs", total=sum(len(pairs[p * per_part:(p + 1) * per_part]) for p in mine))
-        cache: dict[str, PreparedQuery] = {}
+        cache: dict[str, TripletQuery] = {}
         for p in mine:
             key, rel = f"part-{p:06d}", f"parts/part-{p:06d}.npz"
             index = []
@@ -458,7 +459,7 @@ def make_triplets(renders: str | Path | list, out: str | Path, *, size: tuple[in
                 stored: set[str] = set()
                 for q, m, (d_el, d_az) in pairs[p * per_part:(p + 1) * per_part]:
                     if q.id not in cache:
-                        cache = {q.id: prepare_query(q, width, height)}  # pairs are query-major
+                        cache = {q.id: load_triplet_query(q, width, height)}  # pairs are query-major
                     rng = np.random.default_rng(_seed_of(seed, q.id, m.name))
                     found = sample_windows(cache[q.id], m, windows_per_query, min_overlap, altitude_range, rng,
                                            relight)

@@ -63,8 +63,9 @@ def _points(uv, batched: bool, like: torch.Tensor) -> torch.Tensor:
     return uv if batched else uv.unsqueeze(0)
 
 
-def sample_bilinear(img: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
-    """Bilinear samples of (B, H, W) at pixel coordinates (B, N, 2); NaN outside or next to NaN."""
+def sample_pixels_batch(img: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+    """Bilinear samples of (B, H, W) at pixel coordinates (B, N, 2); NaN outside or next to NaN (the batched
+    torch counterpart of `martian_cli.site.sample_pixels`)."""
     b, h, w = img.shape
     uv = torch.nan_to_num(uv, nan=-1.0, posinf=-1.0, neginf=-1.0)  # undefined points fall outside
     u, v = uv[..., 0], uv[..., 1]
@@ -117,7 +118,7 @@ def warp_query_to_window(sample: dict, uv0, rel_tol: float = OCCLUSION_REL_TOL):
     """
     g, batched = _batched(sample)
     uv0 = _points(uv0, batched, g["depth0"])
-    d0 = sample_bilinear(g["depth0"], uv0)
+    d0 = sample_pixels_batch(g["depth0"], uv0)
     K = g["K0"]
     x = (uv0[..., 0] - K[:, None, 0, 2]) / K[:, None, 0, 0] * d0
     y = (uv0[..., 1] - K[:, None, 1, 2]) / K[:, None, 1, 1] * d0
@@ -126,7 +127,7 @@ def warp_query_to_window(sample: dict, uv0, rel_tol: float = OCCLUSION_REL_TOL):
     res = g["res1"][:, None, :]
     uv1 = torch.stack([pts[..., 0] / res[..., 0] - 0.5, -pts[..., 1] / res[..., 1] - 0.5], dim=-1)
     h1, w1 = g["truth_depth1"].shape[-2:]
-    d1 = sample_bilinear(g["truth_depth1"], uv1)
+    d1 = sample_pixels_batch(g["truth_depth1"], uv1)
     d_via_window = _cam_depth(g, _window_point(g, uv1, d1))[..., 2]
     valid = _inside(uv1, h1, w1) & _agree(d_via_window, d0, rel_tol)
     return _out(uv1, valid, batched)
@@ -140,7 +141,7 @@ def warp_window_to_query(sample: dict, uv1, rel_tol: float = OCCLUSION_REL_TOL):
     """
     g, batched = _batched(sample)
     uv1 = _points(uv1, batched, g["depth0"])
-    d1 = sample_bilinear(g["truth_depth1"], uv1)
+    d1 = sample_pixels_batch(g["truth_depth1"], uv1)
     cam = _cam_depth(g, _window_point(g, uv1, d1))
     K = g["K0"]
     z = cam[..., 2]
@@ -148,6 +149,6 @@ def warp_window_to_query(sample: dict, uv1, rel_tol: float = OCCLUSION_REL_TOL):
     v = K[:, None, 1, 1] * cam[..., 1] / z + K[:, None, 1, 2]
     uv0 = torch.stack([u, v], dim=-1)
     h0, w0 = g["depth0"].shape[-2:]
-    d_seen = sample_bilinear(g["depth0"], uv0)
+    d_seen = sample_pixels_batch(g["depth0"], uv0)
     valid = (z > 0) & _inside(uv0, h0, w0) & _agree(z, d_seen, rel_tol)
     return _out(uv0, valid, batched)

@@ -185,7 +185,7 @@ def sample_lattice(raster: Raster, bounds, spacing: float) -> HeightField:
     return HeightField(z, xc0 + i0 * spacing, yc0 - j0 * spacing, spacing)
 
 
-def reflectance(data: np.ndarray) -> np.ndarray:
+def albedo_fraction(data: np.ndarray) -> np.ndarray:
     """Albedo raster -> reflectance 0..1 (integer images scaled by their type's maximum)."""
     if data.dtype.kind in "ui":
         return data.astype(np.float32) / np.float32(np.iinfo(data.dtype).max)
@@ -200,7 +200,7 @@ def texture_crop(raster: Raster, bounds, max_px: int = 4096) -> Texture:
     c1 = min(int(math.ceil((xmax - g.x0) / g.res)) + 1, g.width)
     r0 = max(int(math.floor((g.y0 - ymax) / g.res)) - 1, 0)
     r1 = min(int(math.ceil((g.y0 - ymin) / g.res)) + 1, g.height)
-    data = reflectance(raster.data[r0:r1, c0:c1])
+    data = albedo_fraction(raster.data[r0:r1, c0:c1])
     k = max(1, math.ceil(max(data.shape) / max_px))
     if k > 1:
         h, w = data.shape[0] // k * k, data.shape[1] // k * k

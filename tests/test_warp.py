@@ -94,13 +94,13 @@ def window_points_world(sample, uv1):
     return np.stack([x, y, height(x, y)], 1)
 
 
-def test_sample_bilinear_matches_site_sampler():
+def test_batched_sampler_matches_site_sampler():
     rng = np.random.default_rng(0)
     img = rng.normal(size=(9, 13))
     img[4, 6] = np.nan
     uv = np.stack([rng.uniform(-1, 13, 500), rng.uniform(-1, 9, 500)], 1)
     uv[:3] = [[12, 8], [0, 0], [12, 0]]  # exact corners stay inside
-    ours = warp.sample_bilinear(torch.from_numpy(img)[None], torch.from_numpy(uv)[None])[0].numpy()
+    ours = warp.sample_pixels_batch(torch.from_numpy(img)[None], torch.from_numpy(uv)[None])[0].numpy()
     ref = sample_pixels(img, uv[:, 0], uv[:, 1])
     assert np.array_equal(np.isnan(ours), np.isnan(ref))
     np.testing.assert_allclose(ours[~np.isnan(ref)], ref[~np.isnan(ref)], atol=1e-12)
