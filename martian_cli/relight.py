@@ -96,7 +96,7 @@ NAIVE = RelightConfig(dtm_sigma_m=0.0, split_sigma_m=0.0, slope_sigma_deg=0.0, s
                       work_res_m=0.0)
 _D = RelightConfig()
 # The method's steps in order, each adding one to the previous, at the map's resolution: what
-# bench/relight_eval.py measures (the default adds the 0.5 m work grid).
+# mbl/bench/relight_eval.py measures (the default adds the 0.5 m work grid).
 STEPS = {
     "naive": NAIVE,
     "+dtm_smoothing": replace(NAIVE, dtm_sigma_m=_D.dtm_sigma_m),

@@ -258,7 +258,7 @@ def test_render_speed_tiny(results, tmp_path):
     assert "observations 160x120 @ 2 spp" in r.output and "MP/min" in r.output
     got = json.loads((tmp_path / "render_speed.json").read_text())
     # the fields the former bench/render_speed.py wrote (its committed result)
-    shipped = json.loads((Path(__file__).parents[1] / "bench" / "results" / "render_speed.json").read_text())
+    shipped = json.loads((Path(__file__).parents[1] / "docs" / "results" / "render_speed.json").read_text())
     assert _keys(got) == _keys(shipped)
     o, m = got["observations"], got["map"]
     assert o["size"] == [160, 120] and o["frames"] == 1 and 20.0 <= o["altitudes_m"][0] <= 30.0

@@ -6,7 +6,7 @@ the load average are recorded, so a figure measured on a shared machine can be r
 one (idle wall ~ CPU time / cores).
 
     from mbl.bench.render_speed import run_render_speed
-    result = run_render_speed("bench/results", samples=16, frames=3, map_px=1024)  # -> render_speed.json
+    result = run_render_speed("docs/results", samples=16, frames=3, map_px=1024)  # -> render_speed.json
 """
 
 from __future__ import annotations

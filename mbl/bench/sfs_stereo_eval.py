@@ -2,31 +2,28 @@
 
 Solves `martian_cli.sfs.solve_tile` with the default configuration on the window (one tile) from each
 combination of the site's map renders below and measures it against the true surface as
-bench/sfs_eval.py does (height, slope, sub-3 m relief, relit correlation).
+`mbl.bench.sfs_eval` does (height, slope, sub-3 m relief, relit correlation).
 
-    .venv/bin/python bench/sfs_stereo_eval.py [RENDERS_SITE_FOLDER] [--out bench/results/sfs_window.json]
+    .venv/bin/python -m mbl.bench.sfs_stereo_eval [RENDERS_SITE_FOLDER] [--out docs/results/sfs_window.json]
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 from scipy import ndimage
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "bench"))
+from martian_cli.fileio import read_json, write_json
+from martian_cli.geotiff import read_geotiff, read_grid
+from martian_cli.sfs import SfsConfig, solve_tile
+from martian_cli.site import resample_to
 
-from sfs_eval import metrics  # noqa: E402
+from .sfs_eval import metrics
 
-from martian_cli.fileio import read_json, write_json  # noqa: E402
-from martian_cli.geotiff import read_geotiff, read_grid  # noqa: E402
-from martian_cli.sfs import SfsConfig, solve_tile  # noqa: E402
-from martian_cli.site import resample_to  # noqa: E402
+ROOT = Path(__file__).resolve().parents[2]  # the checkout: its work-data/ and docs/results/
 
 WINDOW = (864, 864, 576, 576)  # col0, row0, width, height: the 144 m at the site's centre
 COMBOS = (["map_el10_az270"], ["map_el40_az270"], ["map_el10_az270", "map_el10_az0"],
@@ -37,7 +34,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("renders", type=Path, nargs="?",
                     default=ROOT / "work-data" / "bench" / "renders" / "site100-576m-6783c4100f")
-    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "sfs_window.json")
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "sfs_window.json")
     args = ap.parse_args()
     R = args.renders
     grid = read_grid(R / "maps" / f"{COMBOS[0][0]}.tif").window(*WINDOW)

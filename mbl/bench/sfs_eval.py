@@ -12,26 +12,24 @@ surface at the map's resolution (0.25 m), over the pixels where both are defined
 and the solver's cost per km^2 from the refined DTM's record. Draws product / refined / truth, hillshaded
 under a moved sun, side by side on a crop.
 
-    .venv/bin/python bench/sfs_eval.py RENDERS_SITE_FOLDER MAP_NAME [MAP_NAME ...] [--out bench/results/sfs_eval.json]
+    .venv/bin/python -m mbl.bench.sfs_eval RENDERS_SITE_FOLDER MAP_NAME [MAP_NAME ...] [--out docs/results/sfs_eval.json]
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
 from scipy import ndimage
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from martian_cli.fileio import read_json, write_json
+from martian_cli.geotiff import read_geotiff, read_grid
+from martian_cli.shading import hillshade
+from martian_cli.site import resample_to
+from martian_cli.synth import DTM_SMOOTH_SIGMA_M
 
-from martian_cli.fileio import read_json, write_json  # noqa: E402
-from martian_cli.geotiff import read_geotiff, read_grid  # noqa: E402
-from martian_cli.shading import hillshade  # noqa: E402
-from martian_cli.site import resample_to  # noqa: E402
-from martian_cli.synth import DTM_SMOOTH_SIGMA_M  # noqa: E402
+ROOT = Path(__file__).resolve().parents[2]  # the checkout: results and pictures are committed under docs/
 
 MOVED_SUNS = ((10.0, 90.0), (10.0, 0.0), (40.0, 180.0))  # (EL, compass AZ)
 
@@ -77,7 +75,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("renders", type=Path, help="a bench renders site folder (site/, maps/, cache/sfs/)")
     ap.add_argument("maps", nargs="+", help="map names with a refined DTM in cache/sfs/")
-    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "sfs_eval.json")
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "sfs_eval.json")
     ap.add_argument("--pictures", type=Path, default=ROOT / "docs" / "sfs")
     args = ap.parse_args()
     results = {}

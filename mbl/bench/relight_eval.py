@@ -16,7 +16,7 @@ the default configuration (fields on the 0.5 m work grid), and two references: t
 TRUE surface as DTM (the ceiling: exact up to 8-bit rounding) and, on a site whose render surface is its
 DTM, naive vs robust (the issue's >0.95 check). Also times the default configuration on a 4000 x 4000 map.
 
-    .venv/bin/python bench/relight_eval.py [--size 256] [--seed 3] [--out bench/results/relight_eval.json]
+    .venv/bin/python -m mbl.bench.relight_eval [--size 256] [--seed 3] [--out docs/results/relight_eval.json]
 """
 
 from __future__ import annotations
@@ -33,14 +33,13 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from martian_cli.fileio import read_json, write_json
+from martian_cli.relight import NAIVE, STEPS, RelightConfig, relight
+from martian_cli.shading import cast_shadows, hillshade, shade
+from martian_cli.site import load_site, resample_to
+from martian_cli.synth import BAKE_SKY, ORTHO_DN_PER_ALBEDO, synth_site
 
-from martian_cli.fileio import read_json, write_json  # noqa: E402
-from martian_cli.relight import NAIVE, STEPS, RelightConfig, relight  # noqa: E402
-from martian_cli.shading import cast_shadows, hillshade, shade  # noqa: E402
-from martian_cli.site import load_site, resample_to  # noqa: E402
-from martian_cli.synth import BAKE_SKY, ORTHO_DN_PER_ALBEDO, synth_site  # noqa: E402
+ROOT = Path(__file__).resolve().parents[2]  # the checkout: results are committed under docs/results/
 
 PAIRS = [((10.0, 0.0), (40.0, 180.0)),  # the issue's experiment: low sun from the north -> afternoon
          ((45.0, 260.0), (20.0, 95.0)),  # a HiRISE-like 3 pm map -> a morning flight (near-opposite)
@@ -202,7 +201,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=float, default=256.0, help="site side, metres")
     ap.add_argument("--seed", type=int, default=3, help="site seed")
-    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "relight_eval.json")
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "relight_eval.json")
     ap.add_argument("--no-timing", action="store_true", help="skip the 4000 x 4000 timing")
     ap.add_argument("--table", type=Path, help="only print the tables of an earlier run's JSON")
     args = ap.parse_args(argv)
