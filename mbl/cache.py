@@ -33,7 +33,7 @@ from martian_cli.geotiff import read_geotiff, write_geotiff
 
 from .geometry import Elevation
 from .matchers.base import Features, Matcher
-from .search import Window
+from .search import PixelBox, Window
 
 FULL_HASH_BYTES = 64 << 20  # files up to this size are hashed whole
 SAMPLE_BLOCKS = 256  # larger ones: their size, head, tail and this many blocks spread evenly over them
@@ -91,14 +91,14 @@ def key_hash(key: dict) -> str:
 
 
 def relit_key(map_path: str | os.PathLike, elevation: Elevation, map_sun, query_sun,
-              area_px: tuple[int, int, int, int], config: dict) -> dict:
+              area_px: PixelBox, config: dict) -> dict:
     """What a relit search area depends on: the map file, the elevation file, both suns (degrees), the
     area (col0, row0, col1, row1 map pixels: exposure and filters depend on it) and the relight settings."""
     # the relight uses relative heights: a DTM's z_top (a full read) changes nothing; a depth map's does
     kind = elevation.source.partition(":")[0]
     return {"map": content_stamp(map_path), "elevation": _elevation_stamp(elevation, with_z_top=kind == "depth"),
             "map_sun": [float(v) for v in map_sun], "query_sun": [float(v) for v in query_sun],
-            "area_px": [int(v) for v in area_px], "relight": config}
+            "area_px": area_px.to_list(), "relight": config}
 
 
 def _drop(path: Path) -> None:

@@ -39,7 +39,7 @@ from .acceptance import ACCEPT_LEVELS, Plausibility, judge, pose_evidence, posit
 from .cache import FeatureCache, key_hash, relit_key
 from .geometry import Elevation, backproject_map, intersect_terrain, map_sidecar, open_elevation, solve_pnp
 from .matchers import Matcher, Matches, default_matcher, make_matcher
-from .search import Window, layout_windows, search_area, window_shape
+from .search import PixelBox, Window, layout_windows, search_area, window_shape, windows_box
 
 
 @dataclass
@@ -291,15 +291,15 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
     area = search_area(grid, None if prior is None else prior[:2], cfg.search_size_m, prior_sigma)
     shape = window_shape(cam.width, cam.height, cfg.window_width_px)
     windows = layout_windows(grid, area, shape, cfg.window_overlap)
-    box = _pixel_box(grid, windows)
+    box = windows_box(grid, windows)
     if relight:
         cfg.relight_config.validate()
         msun, msun_from = resolve_map_sun(map_path, map_sun)
         qsun, qsun_from = resolve_query_sun(query_sun, query_path, grid)
-        box = _pixel_box(grid, windows, int(math.ceil(cfg.relight_margin_m / grid.res)))
+        box = windows_box(grid, windows, int(math.ceil(cfg.relight_margin_m / grid.res)))
     elif map_sun is not None or query_sun is not None:
         raise UserError("a map or query sun is only used to relight the map: add --relight (relight=True)")
-    elevation = open_elevation(map_path, grid, _box_grid(grid, box).bounds, dtm)
+    elevation = open_elevation(map_path, grid, box.grid(grid).bounds, dtm)
     if isinstance(matcher, Matcher):
         if weights is not None:
             raise UserError("pass weights when naming the matcher, not with a Matcher instance")
@@ -327,7 +327,7 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
         "matcher": m.name,
         "weights": m.weights,
         "crs": grid.crs.to_dict(),
-        "search_area_px": list(area),
+        "search_area_px": area.to_list(),
         "relight": {"enabled": False},
         "config": asdict(cfg),
     }
@@ -335,7 +335,7 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
         result["relight"] = {"enabled": True, "map_sun": {"elevation_deg": msun[0], "azimuth_deg": msun[1],
                                                           "source": msun_from},
                              "query_sun": {"elevation_deg": qsun[0], "azimuth_deg": qsun[1], **qsun_from},
-                             "area_px": list(box)}
+                             "area_px": box.to_list()}
 
     def finish(reason: str | None = None, **fields) -> dict:
         times["total"] = time.perf_counter() - t_start
@@ -406,7 +406,7 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
         fields["position_covariance_m2"] = None if cov is None else [[float(f"{v:.6g}") for v in r] for r in cov]
     if not pnp.ok:
         return finish(pnp.reason, **fields)
-    prior_box = None if prior is None else _box_grid(grid, area).bounds
+    prior_box = None if prior is None else area.grid(grid).bounds
     refused = judge(fields["evidence"], m.name + ("+relight" if relight else ""), cfg.accept,
                     pnp.center_world, prior_box, cfg.plausibility)
     if refused:  # the pose stays in the result, apart from an accepted one, for a user who wants to look
@@ -490,48 +490,33 @@ def _match_windows(m: Matcher, read_map, grid: Grid, windows: list[Window], elev
     return found, counts
 
 
-def _pixel_box(grid: Grid, windows: list[Window], margin_px: int = 0) -> tuple[int, int, int, int]:
-    """(col0, row0, col1, row1) of the windows, grown by `margin_px`, clipped to the map."""
-    c0 = max(0, min(w.col0 for w in windows) - margin_px)
-    r0 = max(0, min(w.row0 for w in windows) - margin_px)
-    c1 = min(grid.width, max(w.col0 + w.width for w in windows) + margin_px)
-    r1 = min(grid.height, max(w.row0 + w.height for w in windows) + margin_px)
-    return c0, r0, c1, r1
-
-
-def _box_grid(grid: Grid, box: tuple[int, int, int, int]) -> Grid:
-    c0, r0, c1, r1 = box
-    return grid.window(c0, r0, c1 - c0, r1 - r0)
-
-
-def _relit_area(map_path: Path, grid: Grid, box, elevation: Elevation, suns, rcfg: RelightConfig,
+def _relit_area(map_path: Path, grid: Grid, box: PixelBox, elevation: Elevation, suns, rcfg: RelightConfig,
                 store: FeatureCache | None, key: dict) -> tuple[np.ndarray, bool]:
     """The map's pixels in `box` relit from the map's sun to the query's, and whether the cache had them.
 
     The elevation is the localizer's own (DTM or map depth) on the map grid; the confidence the relight
     also gives is not used: windows are skipped by their elevation and shadow, as unrelit ones.
     """
-    g = _box_grid(grid, box)
+    g = box.grid(grid)
     if store is not None:
         cached = store.get_relit(key)
         if cached is not None and cached.shape == g.shape:
             return cached, True
-    c0, r0 = box[:2]
-    image = read_geotiff(map_path, (c0, r0, g.width, g.height)).data
+    image = read_geotiff(map_path, box.origin_size()).data
     relit, _ = relight_image(image, elevation.window(g), grid.res, *suns, rcfg)
     if store is not None:
         store.put_relit(key, relit, g)
     return relit, False
 
 
-def _map_reader(map_path: Path, relit: np.ndarray | None = None, box=None):
+def _map_reader(map_path: Path, relit: np.ndarray | None = None, box: PixelBox | None = None):
     """window -> its map pixels as uint8 (one intensity scale for the whole map: its declared bit depth),
     read from the GeoTIFF, or cut from `relit` (the map's pixels in `box`)."""
     bits = declared_bits(map_sidecar(map_path), read_dtype(map_path))
     if relit is None:
-        return lambda w: to_uint8(read_geotiff(map_path, w.box).data, bits)
-    c0, r0 = box[:2]
-    return lambda w: to_uint8(relit[w.row0 - r0:w.row0 - r0 + w.height, w.col0 - c0:w.col0 - c0 + w.width], bits)
+        return lambda w: to_uint8(read_geotiff(map_path, w.box.origin_size()).data, bits)
+    return lambda w: to_uint8(relit[w.row0 - box.r0:w.row0 - box.r0 + w.height, w.col0 - box.c0:w.col0 - box.c0 + w.width],
+                              bits)
 
 
 def _query_problem(image: np.ndarray, cfg: LocalizeConfig) -> str | None:

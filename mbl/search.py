@@ -12,6 +12,42 @@ from martian_cli.frames import Grid
 
 
 @dataclass(frozen=True)
+class PixelBox:
+    """A box of map pixels by its corners: columns c0..c1, rows r0..r1, half-open (c1 and r1 outside).
+
+    Readers and `Grid.window` take (col0, row0, width, height) instead: `origin_size()`. The JSON form
+    (`search_area_px`, the relit `area_px`) is the corners, `to_list()`.
+    """
+
+    c0: int
+    r0: int
+    c1: int
+    r1: int
+
+    @classmethod
+    def from_origin_size(cls, col0: int, row0: int, width: int, height: int) -> PixelBox:
+        return cls(col0, row0, col0 + width, row0 + height)
+
+    @property
+    def width(self) -> int:
+        return self.c1 - self.c0
+
+    @property
+    def height(self) -> int:
+        return self.r1 - self.r0
+
+    def origin_size(self) -> tuple[int, int, int, int]:
+        return (self.c0, self.r0, self.width, self.height)
+
+    def grid(self, map_grid: Grid) -> Grid:
+        """The map grid cropped to the box."""
+        return map_grid.window(*self.origin_size())
+
+    def to_list(self) -> list[int]:
+        return [int(self.c0), int(self.r0), int(self.c1), int(self.r1)]
+
+
+@dataclass(frozen=True)
 class Window:
     """A map window in map pixels: columns col0..col0+width, rows row0..row0+height (half-open)."""
 
@@ -20,26 +56,26 @@ class Window:
     width: int
     height: int
 
-    def grid(self, map_grid: Grid) -> Grid:
-        return map_grid.window(self.col0, self.row0, self.width, self.height)
-
     @property
-    def box(self) -> tuple[int, int, int, int]:
-        return (self.col0, self.row0, self.width, self.height)
+    def box(self) -> PixelBox:
+        return PixelBox.from_origin_size(self.col0, self.row0, self.width, self.height)
+
+    def grid(self, map_grid: Grid) -> Grid:
+        return self.box.grid(map_grid)
 
     def to_dict(self) -> dict:
         return {"col0": self.col0, "row0": self.row0, "width": self.width, "height": self.height}
 
 
 def search_area(grid: Grid, prior_xy: tuple[float, float] | None = None, search_size_m: float = 1000.0,
-                prior_sigma_m: tuple[float, float] | None = None) -> tuple[int, int, int, int]:
-    """Pixel box (col0, row0, col1, row1), half-open, clipped to the map.
+                prior_sigma_m: tuple[float, float] | None = None) -> PixelBox:
+    """The box of map pixels to search, clipped to the map.
 
     The whole map without a prior; else a square of `search_size_m` around the prior, or the 3-sigma box
     of `prior_sigma_m` (sx, sy) when given.
     """
     if prior_xy is None:
-        return (0, 0, grid.width, grid.height)
+        return PixelBox(0, 0, grid.width, grid.height)
     x, y = (float(v) for v in prior_xy)
     xmin, ymin, xmax, ymax = grid.bounds
     if not (xmin <= x <= xmax and ymin <= y <= ymax):
@@ -59,7 +95,7 @@ def search_area(grid: Grid, prior_xy: tuple[float, float] | None = None, search_
     # world_to_pixel gives pixel centres: the box edges lie half a pixel outside them
     c0, r0 = max(0, int(math.floor(c0 + 0.5))), max(0, int(math.floor(r0 + 0.5)))
     c1, r1 = min(grid.width, int(math.ceil(c1 + 0.5))), min(grid.height, int(math.ceil(r1 + 0.5)))
-    return (c0, r0, max(c1, c0 + 1), max(r1, r0 + 1))
+    return PixelBox(c0, r0, max(c1, c0 + 1), max(r1, r0 + 1))
 
 
 def window_shape(query_width: int, query_height: int, width_px: int = 1024) -> tuple[int, int]:
@@ -77,7 +113,7 @@ def _starts(a0: int, a1: int, length: int, size: int, overlap: float) -> list[in
     return sorted({int(round(s)) for s in np.linspace(a0, a1 - size, n)})
 
 
-def layout_windows(grid: Grid, area: tuple[int, int, int, int], shape: tuple[int, int],
+def layout_windows(grid: Grid, area: PixelBox, shape: tuple[int, int],
                    overlap: float = 0.10) -> list[Window]:
     """Windows of `shape` (width, height) map pixels tiling `area` with `overlap`.
 
@@ -88,6 +124,13 @@ def layout_windows(grid: Grid, area: tuple[int, int, int, int], shape: tuple[int
     w, h = shape
     s = min(1.0, grid.width / w, grid.height / h)
     w, h = max(1, int(w * s)), max(1, int(h * s))
-    c0, r0, c1, r1 = area
-    return [Window(c, r, w, h) for r in _starts(r0, r1, grid.height, h, overlap)
-            for c in _starts(c0, c1, grid.width, w, overlap)]
+    return [Window(c, r, w, h) for r in _starts(area.r0, area.r1, grid.height, h, overlap)
+            for c in _starts(area.c0, area.c1, grid.width, w, overlap)]
+
+
+def windows_box(grid: Grid, windows: list[Window], margin_px: int = 0) -> PixelBox:
+    """The box holding all `windows`, grown by `margin_px`, clipped to the map."""
+    return PixelBox(max(0, min(w.col0 for w in windows) - margin_px),
+                    max(0, min(w.row0 for w in windows) - margin_px),
+                    min(grid.width, max(w.col0 + w.width for w in windows) + margin_px),
+                    min(grid.height, max(w.row0 + w.height for w in windows) + margin_px))

@@ -32,6 +32,7 @@ from mbl.cli import app
 from mbl.geometry import open_elevation
 from mbl.localize import localize
 from mbl.matchers import make_matcher
+from mbl.search import PixelBox
 
 runner = CliRunner()
 MAP_SUN = (40.0, 260.0)
@@ -152,10 +153,10 @@ def test_cache_keys_separate_suns_areas_settings_and_relit_features(lit, tmp_pat
     g = read_grid(lit.map)
     elevation = open_elevation(lit.map, g, g.bounds, lit.dtm)
     cfg = vars(RelightConfig())
-    key = relit_key(lit.map, elevation, MAP_SUN, QUERY_SUN, (0, 0, 64, 64), cfg)
-    others = [relit_key(lit.map, elevation, MAP_SUN, (40.0, 201.0), (0, 0, 64, 64), cfg),
-              relit_key(lit.map, elevation, MAP_SUN, QUERY_SUN, (0, 0, 64, 65), cfg),
-              relit_key(lit.map, elevation, MAP_SUN, QUERY_SUN, (0, 0, 64, 64), {**cfg, "sky": 0.1})]
+    key = relit_key(lit.map, elevation, MAP_SUN, QUERY_SUN, PixelBox(0, 0, 64, 64), cfg)
+    others = [relit_key(lit.map, elevation, MAP_SUN, (40.0, 201.0), PixelBox(0, 0, 64, 64), cfg),
+              relit_key(lit.map, elevation, MAP_SUN, QUERY_SUN, PixelBox(0, 0, 64, 65), cfg),
+              relit_key(lit.map, elevation, MAP_SUN, QUERY_SUN, PixelBox(0, 0, 64, 64), {**cfg, "sky": 0.1})]
     assert len({key_hash(k) for k in [key, *others]}) == 4
     cache = FeatureCache(tmp_path / "c")
     sift = make_matcher("sift")

@@ -6,7 +6,7 @@ import pytest
 
 from martian_cli.errors import UserError
 from martian_cli.frames import Grid, MarsCRS
-from mbl.search import Window, layout_windows, search_area, window_shape
+from mbl.search import PixelBox, Window, layout_windows, search_area, window_shape, windows_box
 
 
 @pytest.fixture
@@ -16,25 +16,25 @@ def grid():
 
 
 def test_no_prior_searches_the_whole_map(grid):
-    assert search_area(grid) == (0, 0, 8000, 6000)
+    assert search_area(grid) == PixelBox(0, 0, 8000, 6000)
 
 
 def test_prior_gives_a_square_of_search_size(grid):
     x, y = grid.center
-    c0, r0, c1, r1 = search_area(grid, (x, y), search_size_m=500.0)
-    assert (c1 - c0, r1 - r0) == (2000, 2000)  # 500 m at 0.25 m/px
-    assert abs(0.5 * (c0 + c1) - 4000) <= 1 and abs(0.5 * (r0 + r1) - 3000) <= 1
+    box = search_area(grid, (x, y), search_size_m=500.0)
+    assert (box.width, box.height) == (2000, 2000)  # 500 m at 0.25 m/px
+    assert abs(0.5 * (box.c0 + box.c1) - 4000) <= 1 and abs(0.5 * (box.r0 + box.r1) - 3000) <= 1
 
 
 def test_prior_sigma_gives_the_three_sigma_box(grid):
     x, y = grid.center
-    c0, r0, c1, r1 = search_area(grid, (x, y), prior_sigma_m=(10.0, 20.0))
-    assert (c1 - c0, r1 - r0) == (240, 480)  # 6 sigma wide, tall
+    box = search_area(grid, (x, y), prior_sigma_m=(10.0, 20.0))
+    assert (box.width, box.height) == (240, 480)  # 6 sigma wide, tall
 
 
 def test_search_area_is_clipped_to_the_map(grid):
     xmin, ymin, xmax, ymax = grid.bounds
-    assert search_area(grid, (xmin + 10.0, ymax - 10.0), search_size_m=1000.0) == (0, 0, 2040, 2040)
+    assert search_area(grid, (xmin + 10.0, ymax - 10.0), search_size_m=1000.0) == PixelBox(0, 0, 2040, 2040)
 
 
 @pytest.mark.parametrize("prior", [(-2000.0, 1_089_500.0), (0.0, 1_091_000.0)])
@@ -49,7 +49,7 @@ def test_window_height_follows_the_query_aspect():
 
 
 def test_windows_tile_the_area_with_the_overlap(grid):
-    area = (100, 200, 4100, 3200)
+    area = PixelBox(100, 200, 4100, 3200)
     windows = layout_windows(grid, area, (1024, 768), overlap=0.10)
     cols = sorted({w.col0 for w in windows})
     rows = sorted({w.row0 for w in windows})
@@ -62,15 +62,15 @@ def test_windows_tile_the_area_with_the_overlap(grid):
 
 
 def test_small_area_gets_one_full_window_inside_the_map(grid):
-    (w,) = layout_windows(grid, (10, 5, 110, 85), (1024, 768))
+    (w,) = layout_windows(grid, PixelBox(10, 5, 110, 85), (1024, 768))
     assert w == Window(0, 0, 1024, 768)
-    (w,) = layout_windows(grid, (7950, 5990, 8000, 6000), (1024, 768))
+    (w,) = layout_windows(grid, PixelBox(7950, 5990, 8000, 6000), (1024, 768))
     assert (w.col0 + w.width, w.row0 + w.height) == (8000, 6000)
 
 
 def test_map_smaller_than_a_window_shrinks_it_keeping_the_aspect():
     small = Grid(0.0, 0.0, 0.25, 640, 640)
-    windows = layout_windows(small, (0, 0, 640, 640), (1024, 768))
+    windows = layout_windows(small, PixelBox(0, 0, 640, 640), (1024, 768))
     assert {(w.width, w.height) for w in windows} == {(640, 480)}
     assert [w.row0 for w in windows] == [0, 160]
 
@@ -78,3 +78,16 @@ def test_map_smaller_than_a_window_shrinks_it_keeping_the_aspect():
 def test_window_grid_is_the_map_grid_cropped(grid):
     g = Window(40, 80, 1024, 768).grid(grid)
     assert (g.x0, g.y0, g.width, g.height) == (grid.x0 + 10.0, grid.y0 - 20.0, 1024, 768)
+
+
+def test_a_window_and_its_box_name_the_same_pixels(grid):
+    w = Window(40, 80, 1024, 768)
+    assert w.box == PixelBox(40, 80, 1064, 848) == PixelBox.from_origin_size(40, 80, 1024, 768)
+    assert w.box.origin_size() == (40, 80, 1024, 768) and w.box.to_list() == [40, 80, 1064, 848]
+    assert (w.box.width, w.box.height) == (1024, 768)
+
+
+def test_windows_box_holds_the_windows_plus_the_margin_inside_the_map(grid):
+    windows = [Window(10, 20, 100, 50), Window(90, 60, 100, 50)]
+    assert windows_box(grid, windows) == PixelBox(10, 20, 190, 110)
+    assert windows_box(grid, windows, margin_px=15) == PixelBox(0, 5, 205, 125)

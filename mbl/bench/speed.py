@@ -70,12 +70,12 @@ class SpeedConfig:
 def grid_window_count(cfg: SpeedConfig) -> int:
     """Windows that tile a search area of `search_size_m` on a map of `map_res_m` (mbl.search's layout)."""
     from martian_cli.frames import Grid
-    from mbl.search import layout_windows, window_shape
+    from mbl.search import PixelBox, layout_windows, window_shape
 
     n = int(round(cfg.search_size_m / cfg.map_res_m))
     grid = Grid(0.0, cfg.search_size_m, cfg.map_res_m, n, n)
     shape = window_shape(cfg.size[0], cfg.size[1], cfg.window_width_px)
-    return len(layout_windows(grid, (0, 0, n, n), shape, cfg.window_overlap))
+    return len(layout_windows(grid, PixelBox(0, 0, n, n), shape, cfg.window_overlap))
 
 
 # ------------------------------------------------------------------------------------------ measuring
