@@ -50,6 +50,7 @@ from martian_cli.errors import UserError
 from martian_cli.fileio import Manifest, atomic_path, parse_shard, read_json
 from martian_cli.frames import Grid, PinholeCamera
 from martian_cli.geotiff import check_elevation_raster, read_dtype, read_geotiff, read_grid
+from martian_cli.layout import MAPS, QUERIES, map_files, query_files
 from martian_cli.progress import progress_bar
 from martian_cli.relight import RelightConfig, _covering_window
 from martian_cli.relight import relight as relight_image
@@ -118,9 +119,10 @@ def scan_renders(folder: str | Path) -> tuple[list[QueryRender], list[MapRender]
     if not folder.is_dir():
         raise UserError(f"{folder}: no such renders folder; make one with `mars-mbl render dataset`")
     maps = []
-    for js in sorted((folder / "maps").glob("*.json")):
+    for js in sorted((folder / MAPS).glob("*.json")):
         name = js.stem
-        paths = [js.with_name(f"{name}{s}.tif") for s in ("", "_depth", "_truth_depth")]
+        files = map_files(folder, name)
+        paths = [files.image, files.depth, files.truth_depth]
         missing = [p.name for p in paths if not p.exists()]
         if missing:
             raise UserError(f"{js.parent}: map {name} lacks {', '.join(missing)}; re-render it")
@@ -133,9 +135,10 @@ def scan_renders(folder: str | Path) -> tuple[list[QueryRender], list[MapRender]
     if not maps:
         raise UserError(f"{folder}: no maps (maps/<name>.json + .tif); render some with `mars-mbl render dataset`")
     queries = []
-    for js in sorted((folder / "queries").glob("*.json")):
+    for js in sorted((folder / QUERIES).glob("*.json")):
         qid = js.stem
-        image, depth = js.with_name(f"{qid}.png"), js.with_name(f"{qid}_depth.npz")
+        files = query_files(folder, qid)
+        image, depth = files.image, files.depth
         if not image.exists():
             raise UserError(f"{js.parent}: query {qid} has no image {image.name}; re-render it")
         if not depth.exists():

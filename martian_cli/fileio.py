@@ -8,6 +8,8 @@ import os
 import tempfile
 from pathlib import Path
 
+from .layout import sidecar_of
+
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike):
@@ -197,11 +199,6 @@ def parse_shard(text: str | None) -> tuple[int, int]:
     if n < 1 or not 0 <= k < n:
         raise UserError(f"--shard {text!r}: need 0 <= K < N")
     return k, n
-
-
-def sidecar_of(path: str | os.PathLike) -> Path:
-    """The `<name>.json` beside `<name>.<ext>` (a render's or a map's metadata)."""
-    return Path(path).with_suffix(".json")
 
 
 def check_writable(path: str | os.PathLike, option: str, folder: bool = False) -> Path:

@@ -44,6 +44,7 @@ from .errors import UserError
 from .fileio import check_outputs, check_writable, read_json
 from .frames import sun_direction
 from .geotiff import check_elevation_raster, read_geotiff, read_grid, write_geotiff
+from .layout import SITE_FILES, SITE_JSON, sidecar_of
 from .shading import MODELS, cast_shadows, hillshade
 from .site import resample_to
 
@@ -565,13 +566,13 @@ def map_sun_from_metadata(path: str | os.PathLike) -> tuple[float, float] | None
     NORTH_AZIMUTH = 270 (north up, as on map-projected orthos) when absent; elevation = 90 - incidence.
     """
     path = Path(path)
-    side = path.with_suffix(".json")
+    side = sidecar_of(path)
     if side.exists() and side != path:
         sun = _json_sun(read_json(side), side)
         if sun is not None:
             return sun
-    site_json = path.parent / "site.json"
-    if path.name == "ortho.tif" and site_json.exists():
+    site_json = path.parent / SITE_JSON
+    if path.name == SITE_FILES["ortho"][0] and site_json.exists():
         products = read_json(site_json).get("provenance", {}).get("products", {})
         baked = (products.get("ortho") or {}).get("baked_sun")
         if baked:

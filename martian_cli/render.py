@@ -33,6 +33,7 @@ from .frames import (
     rotation_from_ypr,
 )
 from .geotiff import Raster, read_grid, write_geotiff
+from .layout import map_files, query_files
 from .progress import progress_bar
 from .realism import EXPOSURE_LEVEL, EXPOSURE_PERCENTILE, auto_gain
 from .site import load_site, resample_to, sample_bilinear
@@ -473,10 +474,10 @@ def write_map(out: str | os.PathLike, name: str, renderer: SiteRenderer, sun: Su
               bits: int = 8, image: tuple[np.ndarray, dict] | None = None) -> list[Path]:
     """maps/<name>.tif, <name>_depth.tif (product DTM), <name>_truth_depth.tif, <name>.json.
     `image`: (pixels, exposure record) made from the radiance elsewhere (martian_cli.realism)."""
-    maps = Path(out) / "maps"
     grid: Grid = result["grid"]
     img, exposure = image or to_gray(result["radiance"], bits)
-    paths = [maps / f"{name}.tif", maps / f"{name}_depth.tif", maps / f"{name}_truth_depth.tif", maps / f"{name}.json"]
+    files = map_files(out, name)
+    paths = [files.image, files.depth, files.truth_depth, files.sidecar]
     write_geotiff(paths[0], img, grid)
     write_geotiff(paths[1], result["depth"], grid)
     write_geotiff(paths[2], result["truth_depth"], grid)
@@ -504,9 +505,9 @@ def write_observation(out: str | os.PathLike, obs_id: str, renderer: SiteRendere
     """queries/<id>.png, <id>_depth.npz (key 'depth'), <id>.json; `image` as in write_map."""
     import cv2
 
-    q = Path(out) / "queries"
     img, exposure = image or to_gray(result["radiance"], bits)
-    paths = [q / f"{obs_id}.png", q / f"{obs_id}_depth.npz", q / f"{obs_id}.json"]
+    files = query_files(out, obs_id)
+    paths = [files.image, files.depth, files.sidecar]
     ok, png = cv2.imencode(".png", img)
     if not ok:
         raise RuntimeError("PNG encoding failed")

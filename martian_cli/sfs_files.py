@@ -29,10 +29,10 @@ from .fileio import (
     file_is_whole,
     parse_shard,
     read_json,
-    sidecar_of,
     write_json,
 )
 from .geotiff import check_elevation_raster, read_geotiff, read_grid, write_geotiff
+from .layout import sidecar_of
 from .relight import _covering_window, check_sun, map_sun_from_metadata
 from .sfs import SfsConfig, TileResult, solve_tile
 from .site import resample_to

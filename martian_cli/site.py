@@ -12,6 +12,7 @@ from .errors import UserError
 from .fileio import read_json
 from .frames import Grid
 from .geotiff import Raster
+from .layout import SITE_JSON
 from .site_folder import Site
 from .synth import synth_site
 
@@ -24,13 +25,13 @@ def load_site(folder: str | os.PathLike | None = None) -> Site:
     if folder is None:
         return default_site()
     folder = Path(folder)
-    if not (folder / "site.json").exists():
-        raise UserError(f"{folder}: not a site folder (no site.json); make one with "
+    if not (folder / SITE_JSON).exists():
+        raise UserError(f"{folder}: not a site folder (no {SITE_JSON}); make one with "
                         "`mars-mbl site synth --out DIR` or `mars-mbl site import`")
-    meta = read_json(folder / "site.json")
+    meta = read_json(folder / SITE_JSON)
     for layer in ("dtm", "ortho"):
         if layer not in meta.get("files", {}):
-            raise UserError(f"{folder}/site.json lists no {layer}; the site is incomplete, recreate it")
+            raise UserError(f"{folder}/{SITE_JSON} lists no {layer}; the site is incomplete, recreate it")
     return Site(folder, meta)
 
 
@@ -46,7 +47,7 @@ def cache_dir() -> Path:
 def default_site() -> Site:
     """The built-in default site: synthetic, seed 0, 512 m; generated once and cached."""
     folder = cache_dir() / f"default-site-seed{DEFAULT_SITE_SEED}-{int(DEFAULT_SITE_SIZE_M)}m"
-    if not (folder / "site.json").exists():
+    if not (folder / SITE_JSON).exists():
         synth_site(folder, seed=DEFAULT_SITE_SEED, size_m=DEFAULT_SITE_SIZE_M)
     return load_site(folder)
 

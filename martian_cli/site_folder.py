@@ -1,6 +1,6 @@
 """A site folder: the `Site` handle on its product and truth layers, and `write_site`.
 
-Folder layout (`site.json` lists every file with its role):
+Folder layout (`site.json` lists every file with its role; the names: `layout.SITE_FILES`):
     dtm.tif              product DTM, float32 m, NaN no-data, ~1 m/post     (role "product")
     ortho.tif            product orthoimage, grayscale, ~0.25 m/px          (role "product")
     truth/surface.tif    true surface at the ortho's resolution (synthetic)  (role "truth")
@@ -18,13 +18,7 @@ from pathlib import Path
 from .errors import UserError
 from .fileio import write_json
 from .geotiff import Raster, read_geotiff, write_geotiff
-
-SITE_FILES = {
-    "dtm": ("dtm.tif", "product"),
-    "ortho": ("ortho.tif", "product"),
-    "truth_surface": ("truth/surface.tif", "truth"),
-    "truth_albedo": ("truth/albedo.tif", "truth"),
-}
+from .layout import SITE_FILES, SITE_JSON, site_file
 
 
 @dataclass
@@ -73,7 +67,7 @@ def write_site(folder: str | os.PathLike, name: str, center_lat: float, center_l
     files = {}
     for layer, raster in layers.items():
         rel, role = SITE_FILES[layer]
-        write_geotiff(folder / rel, raster.data, raster.grid)
+        write_geotiff(site_file(folder, layer), raster.data, raster.grid)
         files[layer] = {"path": rel, "role": role, "grid": raster.grid.to_dict()}
     dtm_grid = layers["dtm"].grid
     xmin, ymin, xmax, ymax = dtm_grid.bounds
@@ -88,5 +82,5 @@ def write_site(folder: str | os.PathLike, name: str, center_lat: float, center_l
         "files": files,
         **(extra or {}),
     }
-    write_json(folder / "site.json", meta)
+    write_json(folder / SITE_JSON, meta)
     return Site(folder, meta)

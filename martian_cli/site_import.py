@@ -21,10 +21,11 @@ from .errors import UserError
 from .frames import Grid, MarsCRS
 from .geotiff import Raster, read_geotiff, read_grid
 from .hirise import label_grid, product_label, read_hirise_dtm, read_hirise_ortho
+from .layout import SITE_FILES, SITE_JSON
 from .site import resample_to
-from .site_folder import SITE_FILES, Site, write_site
+from .site_folder import Site, write_site
 
-_SITE_ENTRIES = {"site.json"} | {rel.split("/")[0] for rel, _ in SITE_FILES.values()}
+_SITE_ENTRIES = {SITE_JSON} | {rel.split("/")[0] for rel, _ in SITE_FILES.values()}
 
 
 @dataclass
@@ -72,7 +73,7 @@ def check_out_folder(folder: str | os.PathLike) -> None:
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
         raise UserError(f"{folder}: is a file; --out must be a folder")
-    if not folder.is_dir() or (folder / "site.json").exists():
+    if not folder.is_dir() or (folder / SITE_JSON).exists():
         return
     foreign = sorted(p.name for p in folder.iterdir()
                      if p.name not in _SITE_ENTRIES and not p.name.startswith(".tmp-"))

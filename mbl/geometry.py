@@ -18,6 +18,7 @@ import numpy as np
 from martian_cli.errors import UserError
 from martian_cli.frames import Grid, PinholeCamera
 from martian_cli.geotiff import Raster, check_elevation_raster, read_geotiff, read_grid
+from martian_cli.layout import MapFiles, sidecar_of
 from martian_cli.site import resample_to, sample_pixels
 
 # ------------------------------------------------------------------------------------ elevation
@@ -100,7 +101,7 @@ class DepthElevation(Elevation):
 
 def map_sidecar(map_path: str | os.PathLike) -> dict | None:
     """The renderer's `<name>.json` beside `<name>.tif`, or None."""
-    p = Path(map_path).with_suffix(".json")
+    p = sidecar_of(map_path)
     if not p.exists():
         return None
     try:
@@ -127,7 +128,7 @@ def open_elevation(map_path: str | os.PathLike, map_grid: Grid, area_bounds,
     if dtm is not None:
         return DtmElevation(dtm, map_grid, area_bounds, z_top)
     map_path = Path(map_path)
-    depth = map_path.with_name(f"{map_path.stem}_depth.tif")
+    depth = MapFiles.of(map_path).depth
     if not depth.exists():
         raise UserError(f"{map_path}: no elevation: pass --dtm DTM.tif (the map has no {depth.name} beside it)")
     if z_top is None:

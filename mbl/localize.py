@@ -31,6 +31,7 @@ from martian_cli.errors import UserError
 from martian_cli.fileio import atomic_path, check_outputs, check_writable, read_json, read_user_json, write_json
 from martian_cli.frames import Grid, PinholeCamera, camera_from_dict
 from martian_cli.geotiff import Raster, read_dtype, read_geotiff, read_grid
+from martian_cli.layout import SITE_JSON, MapFiles, sidecar_of
 from martian_cli.progress import progress_bar
 from martian_cli.relight import RelightConfig, check_sun, map_sun_from_metadata
 from martian_cli.relight import relight as relight_image
@@ -98,7 +99,7 @@ def load_camera(camera, query_path: str | os.PathLike | None) -> PinholeCamera:
     if camera is None:
         if query_path is None:
             raise UserError("no camera given: pass camera=PinholeCamera(...) or a camera JSON")
-        camera = Path(query_path).with_suffix(".json")
+        camera = sidecar_of(query_path)
         if not camera.exists():
             raise UserError(f"no camera: pass --camera CAM.json (there is no {camera.name} beside the query)")
     d = read_user_json(camera, "camera JSON")
@@ -114,7 +115,7 @@ def resolve_map_sun(map_path: str | os.PathLike, map_sun=None) -> tuple[tuple[fl
     sun = map_sun_from_metadata(map_path)
     if sun is None:
         raise UserError(f"{map_path}: relighting needs the map's sun and its metadata records none (no sun in "
-                        f"{Path(map_path).with_suffix('.json').name}, no site.json baked_sun, no PDS3 label); "
+                        f"{sidecar_of(map_path).name}, no {SITE_JSON} baked_sun, no PDS3 label); "
                         "give --map-sun EL,AZ")
     return sun, f"metadata of {map_path}"
 
@@ -129,7 +130,7 @@ def resolve_query_sun(query_sun, query_path: str | os.PathLike | None, grid: Gri
         return _sun_from_time(query_sun, grid)
     if query_sun is not None:
         return check_sun(query_sun, "--query-sun"), {"source": "given"}
-    side = None if query_path is None else Path(query_path).with_suffix(".json")
+    side = None if query_path is None else sidecar_of(query_path)
     if side is not None and side.is_file():
         try:
             meta = read_json(side)
@@ -426,7 +427,7 @@ def _check_outputs(out, viz, query_path, map_path: Path, dtm, camera) -> None:
         check_writable(viz, "--viz")
     cam_path = camera if isinstance(camera, (str, os.PathLike)) else None
     check_outputs({"--out": out, "--viz": viz},
-                  [query_path, map_path, map_path.with_name(f"{map_path.stem}_depth.tif"), dtm, cam_path])
+                  [query_path, map_path, MapFiles.of(map_path).depth, dtm, cam_path])
 
 
 def _ground_z(grid: Grid, elevation: Elevation, center_world) -> float | None:

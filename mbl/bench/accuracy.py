@@ -31,6 +31,7 @@ import numpy as np
 
 from martian_cli.errors import UserError
 from martian_cli.fileio import Manifest, parse_shard, read_json, write_json
+from martian_cli.layout import SITE_JSON, map_files, query_files, sidecar_of, site_file
 from mbl.cache import FeatureCache
 from mbl.matchers.base import Matcher
 
@@ -92,7 +93,7 @@ class BenchRenders:
         from martian_cli.synth import synth_site
 
         folder = self.folder / "site"
-        if not (folder / "site.json").exists():
+        if not (folder / SITE_JSON).exists():
             write_json(self.folder / "render.json", self.spec)  # what the folder holds, for people
             bake = lmst_sun(MARTIAN_DAY_MAP_LMST)
             synth_site(folder, seed=self.protocol.site_seed, size_m=self.protocol.site_size_m,
@@ -116,10 +117,10 @@ class BenchRenders:
         return f"{sun.key}_q{i:05d}"
 
     def map_path(self, sun: SunSpec) -> Path:
-        return self.folder / "maps" / f"{self.map_name(sun)}.tif"
+        return map_files(self.folder, self.map_name(sun)).image
 
     def query_path(self, sun: SunSpec, i: int) -> Path:
-        return self.folder / "queries" / f"{self.query_id(sun, i)}.png"
+        return query_files(self.folder, self.query_id(sun, i)).image
 
     def refined_dtm(self, sun: SunSpec) -> Path:
         """The site's product DTM refined from the map of `sun` by shape from shading (martian_cli.sfs),
@@ -128,7 +129,7 @@ class BenchRenders:
 
         path = self.folder / "cache" / "sfs" / f"{self.map_name(sun)}.tif"
         if not path.exists():
-            sfs_geotiff(self.map_path(sun), self.folder / "site" / "dtm.tif", path,
+            sfs_geotiff(self.map_path(sun), site_file(self.folder / "site", "dtm"), path,
                         map_suns=[(sun.elevation_deg, sun.azimuth_deg)])
         return path
 
@@ -462,7 +463,7 @@ def _localize_units(exp: Experiment, units, variants: list[Variant], renders: Be
                 cache = RelitStore(relit, FEATURE_MEMORY_BYTES) if v.relight else FeatureCache(None, FEATURE_MEMORY_BYTES)
                 cache_for = key
             qpath = renders.query_path(c.query_sun, i)
-            meta = read_json(qpath.with_suffix(".json"))
+            meta = read_json(sidecar_of(qpath))
             suns = {}
             if v.relight:  # the render suns, as the flight and the map's metadata would give them
                 suns = dict(relight=True, map_sun=(c.map_sun.elevation_deg, c.map_sun.azimuth_deg),

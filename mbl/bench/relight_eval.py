@@ -34,6 +34,7 @@ import numpy as np
 from scipy import ndimage
 
 from martian_cli.fileio import read_json, write_json
+from martian_cli.layout import SITE_JSON
 from martian_cli.relight import NAIVE, STEPS, RelightConfig, relight
 from martian_cli.shading import cast_shadows, hillshade, shade
 from martian_cli.site import load_site, resample_to
@@ -133,7 +134,7 @@ def evaluate(relit, conf, target, target_lit, sift):
 
 def load_case(site_dir: Path, map_sun, target_sun, seed: int, size: float) -> dict:
     """The map (baked ortho), product DTM on its grid, and the truth target under the target sun."""
-    if not (site_dir / "site.json").exists():
+    if not (site_dir / SITE_JSON).exists():
         synth_site(site_dir, seed=seed, size_m=size, bake_sun=map_sun)
     site = load_site(site_dir)
     ortho = site.ortho()

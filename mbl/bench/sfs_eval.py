@@ -25,6 +25,7 @@ from scipy import ndimage
 
 from martian_cli.fileio import read_json, write_json
 from martian_cli.geotiff import read_geotiff, read_grid
+from martian_cli.layout import sidecar_of, site_file
 from martian_cli.shading import hillshade
 from martian_cli.site import resample_to
 from martian_cli.synth import DTM_SMOOTH_SIGMA_M
@@ -79,8 +80,8 @@ def main() -> None:
     ap.add_argument("--pictures", type=Path, default=ROOT / "docs" / "sfs")
     args = ap.parse_args()
     results = {}
-    truth_raster = read_geotiff(args.renders / "site" / "truth" / "surface.tif")
-    product_raster = read_geotiff(args.renders / "site" / "dtm.tif", elevation=True)
+    truth_raster = read_geotiff(site_file(args.renders / "site", "truth_surface"))
+    product_raster = read_geotiff(site_file(args.renders / "site", "dtm"), elevation=True)
     for name in args.maps:
         refined_path = args.renders / "cache" / "sfs" / f"{name}.tif"
         grid = read_grid(refined_path)
@@ -89,7 +90,7 @@ def main() -> None:
         refined = read_geotiff(refined_path).data
         ok = np.isfinite(truth) & np.isfinite(product) & np.isfinite(refined)
         ok = ndimage.binary_erosion(ok, iterations=8)  # keep the edges' differences out
-        record = read_json(refined_path.with_suffix(".json"))
+        record = read_json(sidecar_of(refined_path))
         results[name] = {"map_sun": record["map_suns"][0], "pixels": int(ok.sum()),
                          "product": metrics(product, truth, ok, grid.res),
                          "refined": metrics(refined, truth, ok, grid.res),

@@ -18,6 +18,7 @@ from scipy import ndimage
 
 from martian_cli.fileio import read_json, write_json
 from martian_cli.geotiff import read_geotiff, read_grid
+from martian_cli.layout import map_files, site_file
 from martian_cli.sfs import SfsConfig, solve_tile
 from martian_cli.site import resample_to
 
@@ -37,14 +38,15 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "sfs_window.json")
     args = ap.parse_args()
     R = args.renders
-    grid = read_grid(R / "maps" / f"{COMBOS[0][0]}.tif").window(*WINDOW)
-    truth = resample_to(read_geotiff(R / "site" / "truth" / "surface.tif"), grid)
-    dtm = resample_to(read_geotiff(R / "site" / "dtm.tif", elevation=True), grid)
+    grid = read_grid(map_files(R, COMBOS[0][0]).image).window(*WINDOW)
+    truth = resample_to(read_geotiff(site_file(R / "site", "truth_surface")), grid)
+    dtm = resample_to(read_geotiff(site_file(R / "site", "dtm"), elevation=True), grid)
     ok = ndimage.binary_erosion(np.isfinite(dtm), iterations=16)
 
     def load(name):
-        sun = read_json(R / "maps" / f"{name}.json")["sun"]
-        return read_geotiff(R / "maps" / f"{name}.tif", WINDOW).data, (sun["elevation_deg"], sun["azimuth_deg"])
+        files = map_files(R, name)
+        sun = read_json(files.sidecar)["sun"]
+        return read_geotiff(files.image, WINDOW).data, (sun["elevation_deg"], sun["azimuth_deg"])
 
     out = {"window_px": list(WINDOW), "product": metrics(dtm, truth, ok, grid.res)}
     print("product", {k: round(v, 3) for k, v in out["product"].items()}, flush=True)

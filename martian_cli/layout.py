@@ -1,0 +1,83 @@
+"""The on-disk layout of docs/formats.md: the file names of sites, renders and their sidecars.
+
+Every reader and writer builds these names here, so a name changes in one place:
+
+    site folder     site.json, dtm.tif, ortho.tif, truth/surface.tif, truth/albedo.tif
+    render folder   maps/<name>.tif, maps/<name>_depth.tif, maps/<name>_truth_depth.tif, maps/<name>.json
+                    queries/<id>.png, queries/<id>_depth.npz, queries/<id>.json
+    any image       <name>.json beside <name>.<ext>: its sidecar (a render's metadata, a camera)
+
+The folders one module writes and reads alone keep their names there: the feature cache (mbl.cache),
+triplet parts (geoloftr.triplets), refined elevation (martian_cli.sfs_files), bench rows (mbl.bench.rows).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+SITE_JSON = "site.json"
+# site layer -> (path in the site folder, role): products are what a vehicle has, truth only renders see
+SITE_FILES = {
+    "dtm": ("dtm.tif", "product"),
+    "ortho": ("ortho.tif", "product"),
+    "truth_surface": ("truth/surface.tif", "truth"),
+    "truth_albedo": ("truth/albedo.tif", "truth"),
+}
+
+
+def site_file(folder: str | os.PathLike, layer: str) -> Path:
+    """Where a site folder keeps `layer` (a key of SITE_FILES)."""
+    return Path(folder) / SITE_FILES[layer][0]
+
+
+MAPS = "maps"
+QUERIES = "queries"
+
+
+def sidecar_of(path: str | os.PathLike) -> Path:
+    """The `<name>.json` beside `<name>.<ext>` (a render's or a map's metadata)."""
+    return Path(path).with_suffix(".json")
+
+
+@dataclass(frozen=True)
+class MapFiles:
+    """A rendered map's files: the image, the product DTM's depth, the true depth, the sidecar."""
+
+    image: Path
+    depth: Path
+    truth_depth: Path
+    sidecar: Path
+
+    @classmethod
+    def of(cls, image: str | os.PathLike) -> MapFiles:
+        """The files of the map whose image is `image` (maps/<name>.tif)."""
+        image = Path(image)
+        return cls(image, image.with_name(f"{image.stem}_depth.tif"), image.with_name(f"{image.stem}_truth_depth.tif"),
+                   sidecar_of(image))
+
+
+def map_files(folder: str | os.PathLike, name: str) -> MapFiles:
+    """Map `name` of a render folder."""
+    return MapFiles.of(Path(folder) / MAPS / f"{name}.tif")
+
+
+@dataclass(frozen=True)
+class QueryFiles:
+    """A rendered query's files: the image, its true depth (key 'depth'), the sidecar."""
+
+    image: Path
+    depth: Path
+    sidecar: Path
+
+    @classmethod
+    def of(cls, image: str | os.PathLike) -> QueryFiles:
+        """The files of the query whose image is `image` (queries/<id>.png)."""
+        image = Path(image)
+        return cls(image, image.with_name(f"{image.stem}_depth.npz"), sidecar_of(image))
+
+
+def query_files(folder: str | os.PathLike, query_id: str) -> QueryFiles:
+    """Query `query_id` of a render folder."""
+    return QueryFiles.of(Path(folder) / QUERIES / f"{query_id}.png")
