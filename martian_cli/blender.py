@@ -23,10 +23,10 @@ import numpy as np
 
 from .errors import UserError
 from .frames import BLENDER_FROM_OPENCV_CAM, PinholeCamera, sun_direction
+from .sun import SUN_ANGLE_DEG
 
 ENGINES = {"cycles": "CYCLES", "workbench": "BLENDER_WORKBENCH"}
 DEVICES = ("auto", "cpu", "gpu")
-SUN_ANGLE_DEG = 0.35  # angular diameter of the sun seen from Mars
 MISS_DEPTH = 1e9  # Cycles writes 1e10 where a pixel saw no surface
 
 _bpy = None

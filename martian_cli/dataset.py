@@ -16,11 +16,10 @@ import numpy as np
 from .blender import RenderSettings
 from .errors import UserError
 from .fileio import Manifest, parse_shard
-from .frames import MARTIAN_CAMERA, PinholeCamera, camera_from_dict, paper_to_compass_az
+from .frames import MARTIAN_CAMERA, AzConvention, PinholeCamera, camera_from_dict
 from .progress import progress_bar
 from .realism import Realism, realism_from_dict
 from .render import (
-    AZ_CONVENTIONS,
     Pose,
     SiteRenderer,
     Sun,
@@ -64,8 +63,7 @@ class DatasetConfig:
             raise UserError(f"observations sun_el_power {self.obs_sun_el_power}: need 0.1-10 (1 = uniform)")
         if self.observations < 0:
             raise UserError(f"observations {self.observations}: need 0 or more")
-        if self.az_convention not in AZ_CONVENTIONS:
-            raise UserError(f"unknown azimuth convention {self.az_convention!r}; use compass or martian")
+        AzConvention.parse(self.az_convention)
         for name in ("altitude_m", "yaw_deg", "pitch_deg", "roll_deg", "obs_sun_el_deg", "obs_sun_az_deg"):
             lo, hi = getattr(self, name)
             if lo > hi:
@@ -160,7 +158,7 @@ def map_suns(cfg: DatasetConfig) -> list[tuple[str, Sun]]:
     out = []
     for el in cfg.map_sun_el_deg:
         for az in cfg.map_sun_az_deg[:1] if el == 90.0 else cfg.map_sun_az_deg:
-            az_c = paper_to_compass_az(az) if cfg.az_convention == "martian" else az % 360.0
+            az_c = AzConvention(cfg.az_convention).to_compass(az)
             out.append((f"map_el{el:g}_az{az_c:g}", Sun(el, az_c)))
     return out
 
@@ -179,7 +177,7 @@ def sample_observation(r: SiteRenderer, cfg: DatasetConfig, i: int) -> tuple[Pos
     lo, hi = cfg.obs_sun_el_deg
     el = lo + (hi - lo) * rng.random() ** cfg.obs_sun_el_power
     az = rng.uniform(*cfg.obs_sun_az_deg)
-    sun = Sun(float(el), float(paper_to_compass_az(az) if cfg.az_convention == "martian" else az % 360.0))
+    sun = Sun(float(el), float(AzConvention(cfg.az_convention).to_compass(az)))
     cam = cfg.camera
     b = r.bounds
     for _ in range(MAX_POSE_TRIES):

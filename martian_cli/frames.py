@@ -10,8 +10,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from enum import Enum
 
 import numpy as np
+
+from .errors import UserError
 
 MARS_RADIUS_M = 3396190.0  # IAU Mars sphere used by USGS/HiRISE mosaics
 
@@ -124,6 +127,29 @@ def paper_to_compass_az(az_paper_deg: float) -> float:
 
 
 compass_to_paper_az = paper_to_compass_az  # the map is its own inverse
+
+
+class AzConvention(str, Enum):
+    """How a user's azimuth is measured: `compass`, clockwise from north (what mars-mbl uses and writes
+    everywhere), or `martian`, the paper's renderer, counterclockwise from east (compass = 90 - martian)."""
+
+    compass = "compass"
+    martian = "martian"
+
+    @classmethod
+    def parse(cls, name: str | AzConvention) -> AzConvention:
+        try:
+            return cls(name)
+        except ValueError:
+            raise UserError(f"unknown azimuth convention {name!r}; use compass or martian") from None
+
+    def to_compass(self, az_deg: float) -> float:
+        """An azimuth given in this convention, as compass degrees in [0, 360)."""
+        return paper_to_compass_az(az_deg) if self is AzConvention.martian else az_deg % 360.0
+
+    def from_compass(self, az_deg: float) -> float:
+        """A compass azimuth in this convention (compass ones as they are)."""
+        return compass_to_paper_az(az_deg) if self is AzConvention.martian else az_deg
 
 
 # ------------------------------------------------------------------------------------ cameras

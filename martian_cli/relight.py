@@ -47,6 +47,7 @@ from .geotiff import check_elevation_raster, read_geotiff, read_grid, write_geot
 from .layout import SITE_FILES, SITE_JSON, sidecar_of
 from .shading import MODELS, cast_shadows, hillshade
 from .site import resample_to
+from .sun import check_sun, daytime_sun
 
 TILE = 1024  # map-side tiles (plus a halo) bound the memory of the fine-grid steps
 STRIP_ROWS = 512
@@ -107,19 +108,6 @@ STEPS = {
     "+shadow_handling": replace(_D, hf_relight=False, work_res_m=0.0),
     "+hf_relight": replace(_D, work_res_m=0.0),
 }
-
-
-def check_sun(sun, what: str) -> tuple[float, float]:
-    """(elevation, azimuth) in degrees, elevation strictly above the horizon, azimuth mod 360."""
-    try:
-        el, az = (float(v) for v in sun)
-    except (TypeError, ValueError):
-        raise UserError(f"{what} must be two numbers EL,AZ in degrees, got {sun!r}") from None
-    if not (math.isfinite(el) and math.isfinite(az)):
-        raise UserError(f"{what} ({el}, {az}) must be finite degrees")
-    if not 0.0 < el <= 90.0:
-        raise UserError(f"{what} elevation {el} deg is outside (0, 90]: the sun must be above the horizon")
-    return el, az % 360.0
 
 
 # ---------------------------------------------------------------------------------- array helpers
@@ -504,7 +492,7 @@ def relight_geotiff(map_path: str | os.PathLike, dtm_path: str | os.PathLike, ou
     if map_sun is None:
         map_sun = map_sun_from_metadata(map_path)
         if map_sun is None:
-            raise UserError(f"{map_path}: no acquisition sun in its metadata (no {map_path.with_suffix('.json').name} "
+            raise UserError(f"{map_path}: no acquisition sun in its metadata (no {sidecar_of(map_path).name} "
                             "with a sun, no site.json baked_sun, no PDS3 label); give --map-sun EL,AZ")
     map_sun = check_sun(map_sun, "map sun")
     timed = utc is not None or date is not None or lmst is not None
@@ -515,17 +503,11 @@ def relight_geotiff(map_path: str | os.PathLike, dtm_path: str | os.PathLike, ou
     if target_sun is None:
         if not timed:
             raise UserError("give the flight's sun as --query-sun EL,AZ, or as --utc, or as --date with --lmst")
-        from .sun import format_hms, sun_for
-
         if lat is None or lon is None:
             lat, lon = (float(v) for v in grid.crs.to_latlon(*grid.center))
-        pos = sun_for(lat, lon, utc=utc, date=date, lmst=lmst)
-        if pos.elevation_deg <= 0.0:
-            raise UserError(f"the sun is below the horizon then (elevation {pos.elevation_deg:.1f} deg at LMST "
-                            f"{format_hms(pos.lmst_hours)}, {lat:.3f} N {lon:.3f} E); pick a daytime LMST")
-        target_sun = (pos.elevation_deg, pos.azimuth_deg)
-        when = {"utc": pos.utc.isoformat().replace("+00:00", "Z"), "lmst": format_hms(pos.lmst_hours),
-                "lat_deg": lat, "lon_east_deg": lon}
+        sun = daytime_sun(lat, lon, utc=utc, date=date, lmst=lmst, where=f", {lat:.3f} N {lon:.3f} E")
+        target_sun = sun.el_az
+        when = {"utc": sun.when["utc"], "lmst": sun.when["lmst"], "lat_deg": lat, "lon_east_deg": lon}
     target_sun = check_sun(target_sun, "query sun")
 
     image = read_geotiff(map_path)

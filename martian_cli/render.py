@@ -15,21 +15,20 @@ from __future__ import annotations
 import math
 import os
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from scipy import ndimage
 
-from .blender import SUN_ANGLE_DEG, BlenderScene, HeightField, RenderSettings, Texture
+from .blender import BlenderScene, HeightField, RenderSettings, Texture
 from .errors import UserError
 from .fileio import atomic_path, write_json
 from .frames import (
     MARTIAN_CAMERA,
+    AzConvention,
     Grid,
     PinholeCamera,
-    compass_to_paper_az,
-    paper_to_compass_az,
     rotation_from_ypr,
 )
 from .geotiff import Raster, read_grid, write_geotiff
@@ -38,29 +37,14 @@ from .progress import progress_bar
 from .realism import EXPOSURE_LEVEL, EXPOSURE_PERCENTILE, auto_gain
 from .site import load_site, resample_to, sample_bilinear
 from .site_folder import Site
-from .sun import MEAN_IRRADIANCE_W_M2
+from .sun import Sun, daytime_sun
 
-AZ_CONVENTIONS = ("compass", "martian")
 DEFAULT_MAX_VERTICES = 1_500_000  # terrain vertices per frame: about 2 GB peak RSS with Blender and Cycles
 MAX_UPSAMPLE = 4  # finest mesh: a quarter of the surface's posting
 FAR_FIELD_VERTICES = 512  # far-field lattice per side at most
 
 
 # ---------------------------------------------------------------------------------------------- sun
-
-@dataclass(frozen=True)
-class Sun:
-    elevation_deg: float
-    azimuth_deg: float  # compass: clockwise from north
-    irradiance_w_m2: float = MEAN_IRRADIANCE_W_M2
-    when: dict = field(default_factory=dict)  # utc / lmst / ls when the sun came from a time
-
-    def to_dict(self) -> dict:
-        return {"elevation_deg": self.elevation_deg, "azimuth_deg": self.azimuth_deg,
-                "azimuth_convention": "compass, clockwise from north",
-                "azimuth_martian_deg": compass_to_paper_az(self.azimuth_deg),
-                "irradiance_w_m2": self.irradiance_w_m2, "angular_diameter_deg": SUN_ANGLE_DEG, **self.when}
-
 
 def check_elevation(el: float) -> None:
     """One rule for every sun that lights a map or a view (render, dataset, relight): 0 < el <= 90."""
@@ -81,36 +65,24 @@ def check_tile(tile_px: int, option: str = "--tile") -> int:
 
 
 def make_sun(site: Site | None = None, el: float | None = None, az: float | None = None,
-             az_convention: str = "compass", utc: str | None = None, date: str | None = None,
-             lmst: str | None = None) -> Sun:
-    """The sun from --el/--az, or from --utc or --date + --lmst at the site's latitude/longitude."""
-    if az_convention not in AZ_CONVENTIONS:
-        raise UserError(f"unknown azimuth convention {az_convention!r}; use compass or martian")
+             az_convention: str | AzConvention = AzConvention.compass, utc: str | None = None,
+             date: str | None = None, lmst: str | None = None) -> Sun:
+    """The sun from --el/--az (AZ in `az_convention`), or from --utc or --date + --lmst at the site's
+    latitude/longitude."""
+    convention = AzConvention.parse(az_convention)
     timed = utc is not None or date is not None or lmst is not None
     if timed:
         if el is not None or az is not None:
             raise UserError("give the sun either as --el/--az or as a time (--utc, or --date with --lmst), not both")
-        from .sun import format_hms, solar_irradiance_w_m2, sun_for
-
         if site is None:
             raise UserError("a sun from a time needs the site's latitude/longitude: pass a site")
-        lat, lon = site.center_latlon
-        pos = sun_for(lat, lon, utc=utc, date=date, lmst=lmst)
-        if pos.elevation_deg <= 0.0:
-            raise UserError(f"the sun is below the horizon then (elevation {pos.elevation_deg:.1f} deg at "
-                            f"LMST {format_hms(pos.lmst_hours)}); pick a daytime LMST")
-        when = {"utc": pos.utc.isoformat().replace("+00:00", "Z"), "lmst": format_hms(pos.lmst_hours),
-                "ltst": format_hms(pos.ltst_hours), "ls_deg": pos.ls_deg,
-                "heliocentric_distance_au": pos.heliocentric_distance_au}
-        return Sun(pos.elevation_deg, pos.azimuth_deg, solar_irradiance_w_m2(pos.utc), when)
+        return daytime_sun(*site.center_latlon, utc=utc, date=date, lmst=lmst)
     if el is None or az is None:
         raise UserError("give the sun as --el and --az (degrees), or as --utc, or as --date with --lmst")
     check_elevation(el)
     if not math.isfinite(az):
         raise UserError(f"sun azimuth {az} deg: must be a finite number of degrees")
-    if az_convention == "martian":
-        az = paper_to_compass_az(az)
-    return Sun(float(el), float(az) % 360.0)
+    return Sun(float(el), float(convention.to_compass(az)))
 
 
 # --------------------------------------------------------------------------------- terrain sampling

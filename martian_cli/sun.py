@@ -1,11 +1,13 @@
-"""Mars sun position: the Mars24 algorithm (Allison & McEwen 2000, current NASA GISS constants).
+"""The sun: the `Sun` every command lights or matches under, and its position from the Mars24 algorithm
+(Allison & McEwen 2000, current NASA GISS constants).
 
 UTC -> TT -> days since J2000 -> orbit (mean anomaly, fictitious mean sun, perturbations) -> Ls,
 equation of time, Mars Sol Date, Mars Coordinated Time -> local mean / true solar time, subsolar
 point and heliocentric distance -> the sun's elevation and azimuth at a site.
 
 Angles are degrees. Site latitude is planetocentric and longitude is east (the project's frames,
-see DESIGN.md); azimuth is compass (clockwise from north). Times are hours in [0, 24).
+see DESIGN.md); azimuth is compass (clockwise from north): a user's azimuth in the paper's convention is
+converted on the way in (`frames.AzConvention`). Times are hours in [0, 24).
 """
 
 from __future__ import annotations
@@ -14,9 +16,10 @@ import datetime as dt
 import math
 import re
 from bisect import bisect_right
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from .errors import UserError
+from .frames import compass_to_paper_az
 
 UTC = dt.timezone.utc
 J2000_UTC = dt.datetime(2000, 1, 1, 12, tzinfo=UTC)  # J2000.0 is 12:00 TT; TT-UTC is added separately
@@ -25,6 +28,7 @@ SOL_EARTH_DAYS = 1.0274912517  # one mean solar day on Mars in Earth (TT) days
 MARS_FLATTENING = 1.0 / 169.8  # IAU Mars ellipsoid, for planetographic latitude of the local vertical
 MEAN_DISTANCE_AU = 1.5237
 MEAN_IRRADIANCE_W_M2 = 590.0
+SUN_ANGLE_DEG = 0.35  # angular diameter of the sun seen from Mars
 
 # TAI-UTC in seconds from each date on (IERS Bulletin C). None announced after 2017, so later dates keep 37.
 _LEAP_SECONDS = [
@@ -69,7 +73,44 @@ class MarsTime:
 
 
 @dataclass(frozen=True)
+class Sun:
+    """A sun lighting a scene: elevation above the horizon and compass azimuth (degrees), irradiance, and
+    the time it came from when it came from one. The numerical code (shading, relight, sfs) takes its
+    `el_az` pair."""
+
+    elevation_deg: float
+    azimuth_deg: float  # compass: clockwise from north
+    irradiance_w_m2: float = MEAN_IRRADIANCE_W_M2
+    when: dict = field(default_factory=dict)  # utc / lmst / ls when the sun came from a time
+
+    @property
+    def el_az(self) -> tuple[float, float]:
+        return self.elevation_deg, self.azimuth_deg
+
+    def to_dict(self) -> dict:
+        return {"elevation_deg": self.elevation_deg, "azimuth_deg": self.azimuth_deg,
+                "azimuth_convention": "compass, clockwise from north",
+                "azimuth_martian_deg": compass_to_paper_az(self.azimuth_deg),
+                "irradiance_w_m2": self.irradiance_w_m2, "angular_diameter_deg": SUN_ANGLE_DEG, **self.when}
+
+
+def check_sun(sun, what: str) -> tuple[float, float]:
+    """(elevation, azimuth) in degrees, elevation strictly above the horizon, azimuth mod 360."""
+    try:
+        el, az = (float(v) for v in sun)
+    except (TypeError, ValueError):
+        raise UserError(f"{what} must be two numbers EL,AZ in degrees, got {sun!r}") from None
+    if not (math.isfinite(el) and math.isfinite(az)):
+        raise UserError(f"{what} ({el}, {az}) must be finite degrees")
+    if not 0.0 < el <= 90.0:
+        raise UserError(f"{what} elevation {el} deg is outside (0, 90]: the sun must be above the horizon")
+    return el, az % 360.0
+
+
+@dataclass(frozen=True)
 class SunPosition:
+    """Where Mars24 puts the sun at a site and instant."""
+
     elevation_deg: float
     azimuth_deg: float  # compass: clockwise from north
     lmst_hours: float
@@ -77,6 +118,13 @@ class SunPosition:
     ls_deg: float
     heliocentric_distance_au: float
     utc: dt.datetime
+
+    def to_sun(self) -> Sun:
+        """This sun, with the irradiance of its date and the times it came from."""
+        when = {"utc": self.utc.isoformat().replace("+00:00", "Z"), "lmst": format_hms(self.lmst_hours),
+                "ltst": format_hms(self.ltst_hours), "ls_deg": self.ls_deg,
+                "heliocentric_distance_au": self.heliocentric_distance_au}
+        return Sun(self.elevation_deg, self.azimuth_deg, solar_irradiance_w_m2(self.utc), when)
 
 
 def _as_utc(utc: dt.datetime) -> dt.datetime:
@@ -252,3 +300,13 @@ def sun_for(site_lat: float, site_lon: float, utc: dt.datetime | str | None = No
     elif isinstance(utc, str):
         utc = parse_utc(utc)
     return sun_position(utc, site_lat, site_lon)
+
+
+def daytime_sun(site_lat: float, site_lon: float, utc: dt.datetime | str | None = None,
+                date: dt.date | str | None = None, lmst: float | str | None = None, where: str = "") -> Sun:
+    """`sun_for` as a `Sun`, refused when it is at or below the horizon (`where`: the place, for the message)."""
+    pos = sun_for(site_lat, site_lon, utc=utc, date=date, lmst=lmst)
+    if pos.elevation_deg <= 0.0:
+        raise UserError(f"the sun is below the horizon then (elevation {pos.elevation_deg:.1f} deg at LMST "
+                        f"{format_hms(pos.lmst_hours)}{where}); pick a daytime LMST")
+    return pos.to_sun()

@@ -33,8 +33,9 @@ from martian_cli.frames import Grid, PinholeCamera, camera_from_dict
 from martian_cli.geotiff import Raster, read_dtype, read_geotiff, read_grid
 from martian_cli.layout import SITE_JSON, MapFiles, sidecar_of
 from martian_cli.progress import progress_bar
-from martian_cli.relight import RelightConfig, check_sun, map_sun_from_metadata
+from martian_cli.relight import RelightConfig, map_sun_from_metadata
 from martian_cli.relight import relight as relight_image
+from martian_cli.sun import check_sun, daytime_sun
 
 from .acceptance import ACCEPT_LEVELS, Plausibility, judge, pose_evidence, position_covariance
 from .cache import FeatureCache, key_hash, relit_key
@@ -145,19 +146,14 @@ def resolve_query_sun(query_sun, query_path: str | os.PathLike | None, grid: Gri
 
 
 def _sun_from_time(when: dict, grid: Grid) -> tuple[tuple[float, float], dict]:
-    from martian_cli.sun import format_hms, sun_for
-
     unknown = sorted(set(when) - {"utc", "date", "lmst"})
     if unknown:
         raise UserError(f"query sun time: unknown keys {unknown}; give {{'utc': ...}} or {{'date': ..., 'lmst': ...}}")
     lat, lon = (float(v) for v in grid.crs.to_latlon(*grid.center))
-    pos = sun_for(lat, lon, utc=when.get("utc"), date=when.get("date"), lmst=when.get("lmst"))
-    if pos.elevation_deg <= 0.0:
-        raise UserError(f"the sun is below the horizon then (elevation {pos.elevation_deg:.1f} deg at LMST "
-                        f"{format_hms(pos.lmst_hours)}, {lat:.3f} N {lon:.3f} E, the map's centre); pick a daytime LMST")
-    return (check_sun((pos.elevation_deg, pos.azimuth_deg), "query sun"),
-            {"source": "mars24", "utc": pos.utc.isoformat().replace("+00:00", "Z"),
-             "lmst": format_hms(pos.lmst_hours), "lat_deg": lat, "lon_east_deg": lon})
+    sun = daytime_sun(lat, lon, utc=when.get("utc"), date=when.get("date"), lmst=when.get("lmst"),
+                      where=f", {lat:.3f} N {lon:.3f} E, the map's centre")
+    return (check_sun(sun.el_az, "query sun"),
+            {"source": "mars24", "utc": sun.when["utc"], "lmst": sun.when["lmst"], "lat_deg": lat, "lon_east_deg": lon})
 
 
 def prepare_query(image: np.ndarray, long_side: int, yaw_deg: float | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -127,6 +127,21 @@ def test_cli_caches_the_relit_area_apart_from_plain_features(lit, tmp_path):
     assert all(list((p.parent).glob("*.npz")) for p in cache.glob("*/key.json"))
 
 
+def test_cli_az_convention_martian_reads_the_papers_azimuths(lit, tmp_path):
+    out = tmp_path / "pose.json"
+    args = ["localize", str(lit.query), "--map", str(lit.map), "--dtm", str(lit.dtm), "--matcher", "sift",
+            "--yaw-prior", "20", "--relight", "--az-convention", "martian", "--out", str(out)]
+    for option, (el, az) in (("--map-sun", MAP_SUN), ("--query-sun", QUERY_SUN)):
+        args += [option, f"{el},{(90.0 - az) % 360.0}"]  # the paper's azimuth: counterclockwise from east
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    pose = json.loads(out.read_text())
+    rl = pose["relight"]  # recorded as compass, whatever the options' convention
+    assert (rl["map_sun"]["elevation_deg"], rl["map_sun"]["azimuth_deg"]) == MAP_SUN
+    assert (rl["query_sun"]["elevation_deg"], rl["query_sun"]["azimuth_deg"]) == QUERY_SUN
+    assert position_error(pose, lit) < 2.0
+
+
 def test_query_sun_from_the_query_render_json(lit):
     r = localize(lit.query_with_sun, lit.map, dtm=lit.dtm, matcher="sift", yaw_prior_deg=20.0, relight=True)
     qs = r["relight"]["query_sun"]
@@ -189,11 +204,14 @@ def _bad(lit, tiny_site, tmp):
                          "below the horizon"),
         "sun without relight": ([q, "--map", m, "--dtm", d, "--matcher", "sift", "--query-sun", "40,200"],
                                 "add --relight"),
+        "unknown azimuth convention": ([q, "--map", m, "--dtm", d, *rl, "--query-sun", "40,200", "--az-convention",
+                                        "east"], "unknown azimuth convention"),
     }
 
 
 @pytest.mark.parametrize("case", ["no map sun", "map sun elevation", "query sun elevation", "no query sun",
-                                  "sun and time", "sun at night", "sun without relight"])
+                                  "sun and time", "sun at night", "sun without relight",
+                                  "unknown azimuth convention"])
 def test_bad_relight_input_is_one_line_and_exit_2(lit, tiny_site, tmp_path, case):
     args, text = _bad(lit, tiny_site, tmp_path)[case]
     out, cache = tmp_path / "pose.json", tmp_path / "cache"

@@ -255,6 +255,19 @@ def test_cli_takes_the_flight_sun_from_the_clock_at_the_maps_centre(files):
     assert "LMST 15:00:00" in text and read_geotiff(files / "relit.tif").data.shape == (384, 384)
 
 
+def test_cli_az_convention_martian_reads_the_papers_azimuths(files):
+    compass, martian = files / "compass.tif", files / "martian.tif"
+    code, text = run([files / "map.tif", "--dtm", files / "dtm.tif", "--map-sun", "20,30", "--query-sun", "40,200",
+                      "--out", compass])
+    assert code == 0, text
+    # the same suns in the paper's convention, counterclockwise from east: 90 - compass
+    code, text = run([files / "map.tif", "--dtm", files / "dtm.tif", "--map-sun", "20,60", "--query-sun", "40,250",
+                      "--az-convention", "martian", "--out", martian])
+    assert code == 0, text
+    assert "from sun EL 20.0 AZ 30.0 to EL 40.0 AZ 200.0 deg" in text  # reported as compass
+    assert np.array_equal(read_geotiff(compass).data, read_geotiff(martian).data)
+
+
 def _shifted_dtm(files, dx=0.0, lon0=None):
     dtm = read_geotiff(files / "dtm.tif")
     g = dtm.grid
@@ -273,6 +286,7 @@ def _shifted_dtm(files, dx=0.0, lon0=None):
     ("night-time LMST", ["--query-sun", None, "--date", "2031-05-10", "--lmst", "23:00"], "below the horizon"),
     ("no map sun", ["--map-sun", None], "no acquisition sun"),
     ("malformed sun", ["--query-sun", "40"], "comma-separated"),
+    ("unknown azimuth convention", ["--az-convention", "east"], "unknown azimuth convention"),
 ])
 def test_cli_bad_input_exits_2_with_one_line_and_writes_nothing(files, case_name, extra, message):
     args = {"--map": str(files / "map.tif"), "--dtm": str(files / "dtm.tif"), "--map-sun": "20,45",

@@ -158,7 +158,7 @@ class BenchRenders:
                show_progress: bool = True) -> int:
         """Render whichever of these maps and queries are not complete yet; returns how many were made."""
         from martian_cli.progress import progress_bar
-        from martian_cli.render import Sun, write_map, write_observation
+        from martian_cli.render import write_map, write_observation
 
         manifest = Manifest(self.folder, label, meta={"render": self.spec})
         done = set(manifest.merge()["items"]) if (self.folder / "manifest.d").exists() else set()
@@ -172,20 +172,17 @@ class BenchRenders:
         poses = {i: self.pose(i) for i in sorted({i for _, i in todo_queries})}  # fail before rendering
         cam = p.camera
 
-        def sun_of(s: SunSpec) -> Sun:
-            return Sun(s.elevation_deg, s.azimuth_deg, when={"lmst": s.lmst} if s.lmst else {})
-
         with progress_bar(show_progress) as bar:
             task = bar.add_task("rendering maps and queries", total=len(todo_maps) + len(todo_queries))
             for s in todo_maps:
-                result = r.render_map(sun_of(s), grid)
-                paths = write_map(self.folder, self.map_name(s), r, sun_of(s), result)
+                result = r.render_map(s.to_sun(), grid)
+                paths = write_map(self.folder, self.map_name(s), r, s.to_sun(), result)
                 manifest.add(f"maps/{self.map_name(s)}", {"kind": "map", "sun": s.to_dict(),
                                                           "files": [str(q.relative_to(self.folder)) for q in paths]})
                 bar.advance(task, 1)
             for s, i in todo_queries:
-                result = r.render_observation(sun_of(s), cam, poses[i])
-                paths = write_observation(self.folder, self.query_id(s, i), r, sun_of(s), cam, poses[i], result)
+                result = r.render_observation(s.to_sun(), cam, poses[i])
+                paths = write_observation(self.folder, self.query_id(s, i), r, s.to_sun(), cam, poses[i], result)
                 manifest.add(f"queries/{self.query_id(s, i)}", {
                     "kind": "observation", "sun": s.to_dict(), "altitude_agl": poses[i].altitude_agl,
                     "files": [str(q.relative_to(self.folder)) for q in paths]})

@@ -19,7 +19,8 @@ import numpy as np
 
 from martian_cli.blender import RenderSettings
 from martian_cli.errors import UserError
-from martian_cli.frames import MARTIAN_CAMERA, PinholeCamera, compass_to_paper_az, paper_to_compass_az
+from martian_cli.frames import MARTIAN_CAMERA, AzConvention, PinholeCamera
+from martian_cli.sun import Sun, sun_for
 
 AZ_LABEL = "AZ: paper convention, counterclockwise from east (compass = 90 - AZ)"
 JEZERO_LAT, JEZERO_LON = 18.43, 77.44  # the paper's Mars24 panorama site (Fig. 8)
@@ -31,7 +32,8 @@ BENCH_SEEDS_FROM = 100  # synthetic sites 1-99 are for training, 0 is the defaul
 
 @dataclass(frozen=True)
 class SunSpec:
-    """One sun: elevation and compass azimuth in degrees, a file-name key, and the LMST it came from."""
+    """A benchmark condition's sun: elevation and compass azimuth in degrees, a file-name key, and the LMST
+    it came from; the renders light with its `to_sun()`."""
 
     elevation_deg: float
     azimuth_deg: float  # compass, clockwise from north
@@ -41,8 +43,11 @@ class SunSpec:
     @property
     def paper_azimuth_deg(self) -> float:
         """Counterclockwise from east, in (-180, 180] as the paper's Fig. 7 axis."""
-        a = compass_to_paper_az(self.azimuth_deg)
+        a = AzConvention.martian.from_compass(self.azimuth_deg)
         return a - 360.0 if a > 180.0 else a
+
+    def to_sun(self) -> Sun:
+        return Sun(self.elevation_deg, self.azimuth_deg, when={"lmst": self.lmst} if self.lmst else {})
 
     def label(self) -> str:
         when = f"LMST {self.lmst}, " if self.lmst else ""
@@ -56,13 +61,11 @@ class SunSpec:
 
 
 def _paper_sun(el: float, az_paper: float) -> SunSpec:
-    az = paper_to_compass_az(az_paper)
+    az = AzConvention.martian.to_compass(az_paper)
     return SunSpec(float(el), az, f"el{el:g}_az{az:g}")
 
 
 def lmst_sun(lmst: str) -> SunSpec:
-    from martian_cli.sun import sun_for
-
     pos = sun_for(JEZERO_LAT, JEZERO_LON, date=MARTIAN_DAY_DATE, lmst=lmst)
     return SunSpec(round(pos.elevation_deg, 3), round(pos.azimuth_deg, 3), "lmst" + lmst.replace(":", "-"), lmst)
 

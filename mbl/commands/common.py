@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import functools
+import math
 import sys
 
 import typer
 from rich.console import Console
 
 from martian_cli.errors import UserError
+from martian_cli.frames import AzConvention
 
 console = Console(stderr=True)
 out = Console()
@@ -55,6 +57,23 @@ def parse_floats(text: str | None, n: int | tuple[int, ...], option: str) -> tup
     if len(vals) not in counts:
         raise UserError(f"{option} {text!r}: expected {' or '.join(map(str, counts))} comma-separated numbers")
     return vals
+
+
+def az_convention_help(what: str) -> str:
+    """The --az-convention help of a command; `what`: which azimuths it converts ("--az is")."""
+    return (f"How {what} measured: compass (deg clockwise from north) or martian (the paper's: deg "
+            "counterclockwise from east).")
+
+
+def parse_sun(text: str | None, option: str, az_convention: str) -> tuple[float, float] | None:
+    """'EL,AZ' in degrees, AZ in `az_convention` -> (EL, compass AZ): the library takes compass only."""
+    convention = AzConvention.parse(az_convention)  # refused even when no sun is given
+    sun = parse_floats(text, 2, option)
+    if sun is None:
+        return None
+    el, az = sun
+    # a non-finite AZ is left for the sun check to name as the user gave it
+    return el, convention.to_compass(az) if math.isfinite(az) else az
 
 
 def parse_size(text: str, option: str, multiple: int = 1) -> tuple[int, int]:

@@ -10,7 +10,7 @@ import typer
 
 from martian_cli.errors import UserError
 
-from .common import console, parse_floats, user_errors
+from .common import az_convention_help, console, parse_floats, parse_sun, user_errors
 
 
 def register(app: typer.Typer) -> None:
@@ -58,6 +58,8 @@ def register(app: typer.Typer) -> None:
         query_sun: Optional[str] = typer.Option(None, "--query-sun", help="With --relight: the flight's sun EL,AZ in "
                                                 "degrees (elevation, azimuth clockwise from north); default: from "
                                                 "--utc or --date/--lmst, else the sun block of QUERY.json."),
+        az_convention: str = typer.Option("compass", "--az-convention",
+                                          help=az_convention_help("the AZ of --map-sun and --query-sun is")),
         utc: Optional[str] = typer.Option(None, "--utc", help="With --relight: flight time, UTC ISO 8601 (e.g. "
                                           "2031-05-10T12:00:00Z); Mars24 sun at the map's centre."),
         date: Optional[str] = typer.Option(None, "--date", help="With --relight: flight's Earth date YYYY-MM-DD "
@@ -72,7 +74,7 @@ def register(app: typer.Typer) -> None:
         from mbl.localize import LocalizeConfig, localize
 
         when = {k: v for k, v in (("utc", utc), ("date", date), ("lmst", lmst)) if v is not None}
-        sun = parse_floats(query_sun, 2, "--query-sun")
+        sun = parse_sun(query_sun, "--query-sun", az_convention)
         if sun is not None and when:
             raise UserError("give the flight's sun either as --query-sun EL,AZ or as a time (--utc, or --date with "
                             "--lmst), not both")
@@ -80,7 +82,7 @@ def register(app: typer.Typer) -> None:
             query, map_path, dtm=dtm, camera=camera, prior=parse_floats(prior, (2, 3), "--prior"),
             prior_sigma=parse_floats(prior_sigma, 2, "--prior-sigma"), yaw_prior_deg=yaw_prior,
             matcher=matcher, weights=weights, cache=cache, config=LocalizeConfig(search_size_m=search_size, accept=accept),
-            out=out_path, viz=viz, progress=True, relight=relight, map_sun=parse_floats(map_sun, 2, "--map-sun"),
+            out=out_path, viz=viz, progress=True, relight=relight, map_sun=parse_sun(map_sun, "--map-sun", az_convention),
             query_sun=sun if sun is not None else when or None)
         if out_path is None:
             typer.echo(json.dumps(result, indent=2))

@@ -9,7 +9,7 @@ import typer
 
 from martian_cli.relight import NAIVE, RelightConfig, relight_geotiff
 
-from .common import console, out, parse_floats, user_errors
+from .common import az_convention_help, console, out, parse_sun, user_errors
 
 
 def register(app: typer.Typer) -> None:
@@ -23,6 +23,8 @@ def register(app: typer.Typer) -> None:
                                                "azimuth clockwise from north). Default: from the map's metadata "
                                                "(<map>.json, site.json baked_sun, or a HiRISE .LBL)."),
         query_sun: str = typer.Option(None, help="The flight's sun EL,AZ in degrees (elevation, azimuth clockwise from north)."),
+        az_convention: str = typer.Option("compass", "--az-convention",
+                                          help=az_convention_help("the AZ of --map-sun and --query-sun is")),
         utc: str = typer.Option(None, help="Flight time as a UTC instant, ISO 8601 (e.g. 2031-05-10T12:00:00Z), instead of --query-sun."),
         date: str = typer.Option(None, help="Flight's Earth date YYYY-MM-DD (UTC); use with --lmst."),
         lmst: str = typer.Option(None, help="Flight's local mean solar time HH:MM[:SS] (Mars hours); use with --date."),
@@ -39,8 +41,8 @@ def register(app: typer.Typer) -> None:
         """
         config = replace(NAIVE if naive else RelightConfig(), model=model, sky=sky)
         with console.status("relighting"):
-            summary = relight_geotiff(map_path, dtm, out_path, map_sun=parse_floats(map_sun, 2, "--map-sun"),
-                                      target_sun=parse_floats(query_sun, 2, "--query-sun"), utc=utc, date=date,
+            summary = relight_geotiff(map_path, dtm, out_path, map_sun=parse_sun(map_sun, "--map-sun", az_convention),
+                                      target_sun=parse_sun(query_sun, "--query-sun", az_convention), utc=utc, date=date,
                                       lmst=lmst, lat=lat, lon=lon, confidence_path=confidence, config=config)
         ms, ts = summary["map_sun"], summary["target_sun"]
         when = f" ({summary['when']['utc']}, LMST {summary['when']['lmst']})" if summary["when"] else ""

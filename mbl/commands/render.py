@@ -14,11 +14,11 @@ from martian_cli.fileio import check_writable
 from martian_cli.frames import PinholeCamera, camera_from_dict
 from martian_cli.render import MapRequest, ObservationRequest, render
 
-from .common import out, parse_floats, parse_size, user_errors
+from .common import az_convention_help, out, parse_floats, parse_size, user_errors
 
 ENGINE_HELP = "Renderer: cycles (path traced, default) or workbench (fast preview, not physically shaded)."
 DEVICE_HELP = "Cycles device: auto (GPU if Cycles finds one), cpu or gpu."
-AZ_CONV_HELP = "How --az is measured: compass (deg clockwise from north) or martian (the paper's: deg counterclockwise from east)."
+AZ_CONV_HELP = az_convention_help("--az is")
 
 
 def _camera(camera: str | None, size: str, focal: float, sensor: float) -> PinholeCamera:

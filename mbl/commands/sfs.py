@@ -10,7 +10,7 @@ import typer
 from martian_cli.sfs import SfsConfig
 from martian_cli.sfs_files import sfs_geotiff
 
-from .common import console, out, parse_floats, user_errors
+from .common import az_convention_help, console, out, parse_sun, user_errors
 
 
 def register(app: typer.Typer) -> None:
@@ -26,6 +26,7 @@ def register(app: typer.Typer) -> None:
         map_sun: list[str] = typer.Option(None, help="A map's acquisition sun EL,AZ in degrees (elevation, azimuth clockwise "
                                                      "from north): once per map, MAP.tif first, then each --map. "
                                                      "Default: each map's metadata (<map>.json, site.json, .LBL)."),
+        az_convention: str = typer.Option("compass", "--az-convention", help=az_convention_help("the AZ of --map-sun is")),
         shard: str = typer.Option(None, help="K/N: solve the K-th of N shares of the tiles (0-based), or 'auto' "
                                              "(SLURM / Kubernetes); the run that finds every tile done writes the outputs."),
         model: str = typer.Option(SfsConfig.model, help="Reflectance law: lambert or lommel_seeliger (unitless)."),
@@ -38,7 +39,7 @@ def register(app: typer.Typer) -> None:
         Writes the refined elevation (NaN without support), a confidence raster (0..1) and an albedo raster
         (the map's brightness with the shading taken out). Resumes per tile; docs/sfs.md.
         """
-        suns = [parse_floats(s, 2, "--map-sun") for s in map_sun] if map_sun else None
+        suns = [parse_sun(s, "--map-sun", az_convention) for s in map_sun] if map_sun else None
         config = replace(SfsConfig(), model=model, sky=sky, iterations=iterations, tile_px=tile_px)
         summary = sfs_geotiff(map_path, dtm, out_path, maps=maps or (), map_suns=suns, config=config, shard=shard,
                               show_progress=True)

@@ -4,20 +4,14 @@ from __future__ import annotations
 
 import json
 import math
-from enum import Enum
 
 import typer
 
 from martian_cli.errors import UserError
-from martian_cli.frames import compass_to_paper_az
+from martian_cli.frames import AzConvention
 from martian_cli.sun import format_hms, solar_irradiance_w_m2, sun_for
 
 from .common import out, user_errors
-
-
-class AzConvention(str, Enum):
-    compass = "compass"
-    martian = "martian"
 
 
 def register(app: typer.Typer) -> None:
@@ -46,7 +40,7 @@ def register(app: typer.Typer) -> None:
                 raise UserError(f"{option} {value}: must be a finite number of degrees")
         sun = sun_for(lat, lon, utc=utc, date=date, lmst=lmst)
         when = sun.utc
-        az = sun.azimuth_deg if az_convention is AzConvention.compass else compass_to_paper_az(sun.azimuth_deg)
+        az = az_convention.from_compass(sun.azimuth_deg)
         az_words = "clockwise from north" if az_convention is AzConvention.compass else "counterclockwise from east"
         if as_json:
             typer.echo(json.dumps({
