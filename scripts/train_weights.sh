@@ -2,14 +2,14 @@
 # Rebuild the shipped Geo-LoFTR / LoFTR weights (issue 12) with one command. Every step resumes where it
 # stopped (sites are kept, renders and triplets skip what their manifests list, training takes --resume).
 #   sites | renders | triplets | train | ship | all (default: all, in that order); relit: issue 7's variant
-# Override from the environment: OUT (work folder), JOBS (parallel shards, default 2), STEPS.
+# Override from the environment: OUT (work folder), JOBS (parallel shards, default 2), STEPS (stage 3).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 MM=${MM:-.venv/bin/mars-mbl}
 PY=${PY:-.venv/bin/python}
 OUT=${OUT:-work-data/train12}
 JOBS=${JOBS:-2}
-STEPS=${STEPS:-600}
+STEPS=${STEPS:-300}
 STAGE=${1:-all}
 SITES=$($PY -c "import tomllib; d = tomllib.load(open('configs/train_sites.toml', 'rb'))
 for s in d['site']: print(s['seed'], d['size_m'], s['craters'], s['rocks'], s['sand'], s['relief'])")
@@ -58,18 +58,29 @@ if want train; then
   wait
   # 2. the paper's ablation: Geo-LoFTR and LoFTR fine-tuned from that LoFTR with the same data, recipe,
   #    steps and seed (Geo-LoFTR's gated mergers start closed, so it starts as the LoFTR; its depth branch
-  #    and mergers, new, learn at 10x the rate: at 1x their gates had opened by 0.004 after 100 steps)
+  #    and mergers, new, learn at 10x the rate: at 1x their gates had opened by 0.004 after 100 steps);
+  #    a 600-step cosine stopped at its half for the CPU budget
   init=$R/loftr-aliked/last.pt
-  train geoloftr aliked "$R/geoloftr-ft" --init "$init" --steps "$STEPS" --lr 3e-4 --geo-lr-scale 10 --warmup 10 \
-    --val-every 100 --ckpt-every 50 &
-  train loftr aliked "$R/loftr-ft" --init "$init" --steps "$STEPS" --lr 3e-4 --warmup 10 --val-every 100 --ckpt-every 50 &
+  train geoloftr aliked "$R/geoloftr-ft" --init "$init" --steps 600 --stop-at 300 --lr 3e-4 --geo-lr-scale 10 \
+    --warmup 10 --val-every 100 --ckpt-every 50 &
+  train loftr aliked "$R/loftr-ft" --init "$init" --steps 600 --stop-at 300 --lr 3e-4 --warmup 10 --val-every 100 \
+    --ckpt-every 50 &
+  wait
+  # 3. the next 300 steps as a new cosine from the step-300 pair (the rate stage 2 had reached): Geo-LoFTR
+  #    sees half its map windows by depth alone (image blanked) and its gates learn at their own rate,
+  #    because after stage 2 the coarse merger, the one that decides which cells match, added 5% to the
+  #    map's features; the LoFTR twin takes the same schedule
+  train geoloftr aliked "$R/geoloftr-drop" --init "$R/geoloftr-ft/step300.pt" --steps "$STEPS" --lr 1.5e-4 \
+    --geo-lr-scale 10 --gate-lr 0.01 --warmup 5 --map-image-dropout 0.5 --val-every 100 --ckpt-every 25 &
+  train loftr aliked "$R/loftr-ft2" --init "$R/loftr-ft/step300.pt" --steps "$STEPS" --lr 1.5e-4 --warmup 5 \
+    --val-every 100 --ckpt-every 25 &
   wait
 fi
 if [ "$STAGE" = relit ]; then  # issue 7's variant: Geo-LoFTR fine-tuned on I_B relit to each query's sun
   shards triplets-relit $MM make-triplets "${RENDERS[@]}" --out "$OUT/triplets-relit" --size 320x240 \
     --windows-per-query 1 --min-overlap 0.3 --maps-per-query 8 --val-fraction 0.05 --seed 0 --relight
   OMP_NUM_THREADS=1 $MM train --model geoloftr --config aliked --triplets "$OUT/triplets-relit" \
-    --out "$R/geoloftr-relit" --init "$R/loftr-aliked/last.pt" --steps "$STEPS" --lr 3e-4 --warmup 5 --batch 4 \
+    --out "$R/geoloftr-relit" --init "$R/loftr-aliked/last.pt" --steps 600 --lr 3e-4 --warmup 5 --batch 4 \
     --val-every 50 --val-max 48 --ckpt-every 25 --seed 0
 fi
 if want ship; then  # the best validation checkpoints, model only
