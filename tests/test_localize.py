@@ -28,7 +28,9 @@ from mbl.acceptance import FEATURES
 from mbl.cache import FeatureCache
 from mbl.cli import app
 from mbl.geometry import intersect_terrain
-from mbl.localize import LocalizeConfig, localize, prepare_query, query_valid_mask, select_confident
+from mbl.localize import LocalizeConfig, localize
+from mbl.localize.pose import select_confident
+from mbl.localize.query import prepare_query, query_valid_mask
 from mbl.matchers import Matcher, Matches, make_matcher
 from mbl.search import Window
 
@@ -151,7 +153,7 @@ def test_no_match_survives_from_the_black_corners_of_a_turned_query(scene, monke
         seen["uv"] = uv
         raise RuntimeError("captured")
 
-    monkeypatch.setattr(sys.modules["mbl.localize"], "solve_pnp", capture)  # the module, not mbl.localize()
+    monkeypatch.setattr(sys.modules["mbl.localize.pose"], "solve_pnp", capture)  # the stage, not mbl.localize()
     cfg = LocalizeConfig(search_size_m=40.0, window_width_px=256, top_k_per_window=10**6, min_matches=1)
     with pytest.raises(RuntimeError, match="captured"):
         localize(scene.query, scene.map, dtm=scene.dtm, matcher=_EveryPixelMatcher(), config=cfg,
@@ -511,10 +513,80 @@ def test_a_refused_pose_keeps_its_candidate_and_reason(scene, monkeypatch):
 
 
 def test_a_broken_camera_json_is_one_line(tmp_path):
-    from mbl.localize import load_camera
+    from mbl.localize.inputs import load_camera
 
     (tmp_path / "cam.json").write_text("{not json")
     with pytest.raises(UserError, match=r"cam.json: not valid JSON .*; pass a camera JSON"):
         load_camera(tmp_path / "cam.json", None)
     with pytest.raises(UserError, match="nope.json: no such file"):
         load_camera(tmp_path / "nope.json", None)
+
+
+# ------------------------------------------------------------------------------- --config (issue 15)
+
+
+def test_config_file_sets_the_pipeline_and_flags_override_it(scene, tmp_path):
+    conf = tmp_path / "loc.toml"
+    conf.write_text('search_size_m = 60.0\nresize_long_side = 480\naccept = "permissive"\n\n'
+                    "[plausibility]\naltitude_m = [5, 400]\n\n[relight_config]\nsky = 0.1\n")
+    out = tmp_path / "pose.json"
+    res = runner.invoke(app, ["localize", str(scene.query), "--map", str(scene.map), "--dtm", str(scene.dtm),
+                              "--matcher", "sift", "--prior", scene.prior, "--config", str(conf),
+                              "--search-size", "80", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    pose = json.loads(out.read_text())
+    cfg = pose["config"]  # the pose records what it was made with
+    assert cfg["search_size_m"] == 80.0 and cfg["resize_long_side"] == 480 and cfg["accept"] == "permissive"
+    assert cfg["plausibility"]["altitude_m"] == [5.0, 400.0] and cfg["relight_config"]["sky"] == 0.1
+    assert cfg["window_width_px"] == LocalizeConfig().window_width_px  # keys left out keep the defaults
+    c0, r0, c1, r1 = pose["search_area_px"]
+    assert c1 - c0 == 320  # --search-size 80 m at 0.25 m/px, not the file's 60 m
+    assert_localized(pose, scene)
+
+
+def test_named_configs_and_a_pose_jsons_config_block_load():
+    from mbl.localize import CONFIGS, load_config
+
+    assert load_config("default") == LocalizeConfig()
+    assert load_config("per-pair") == LocalizeConfig(per_pair=True)
+    assert set(CONFIGS) >= {"default", "per-pair"}
+
+
+def test_a_config_file_reads_back_the_config_a_pose_records(tmp_path):
+    from dataclasses import asdict
+
+    from mbl.localize import load_config
+
+    cfg = LocalizeConfig(search_size_m=250.0, per_pair=True, accept="strict")
+    lines = [f"{k} = {json.dumps(v)}" for k, v in asdict(cfg).items() if not isinstance(v, dict)]
+    for table in ("plausibility", "relight_config"):
+        lines += [f"[{table}]", *(f"{k} = {json.dumps(v)}" for k, v in asdict(cfg)[table].items())]
+    (tmp_path / "c.toml").write_text("\n".join(lines))
+    assert load_config(tmp_path / "c.toml") == cfg
+
+
+@pytest.mark.parametrize("name, content, message", [
+    ("unknown name", None, "no such named configuration; choose one of default, per-pair"),
+    ("missing.toml", None, "no such config file"),
+    ("broken.toml", "search_size_m = = 3", "not valid TOML"),
+    ("unknown key.toml", "search_radius_m = 3.0", "unknown key 'search_radius_m'"),
+    ("unknown nested key.toml", "[relight_config]\nskies = 0.1", "unknown key 'relight_config.skies'"),
+    ("wrong type.toml", 'window_width_px = "wide"', "window_width_px = 'wide': expected a whole number"),
+    ("table as value.toml", "plausibility = 3", "plausibility is a table"),
+    ("bad level.toml", 'accept = "loose"', "accept = 'loose': choose one of"),
+    ("bad relight.toml", "[relight_config]\nsky = 2.0", "sky term 2.0 must be in (0, 1)"),
+])
+def test_a_bad_config_is_one_line_and_exit_2(scene, tmp_path, monkeypatch, name, content, message):
+    path = tmp_path / name
+    if content is not None:
+        path.write_text(content)
+    monkeypatch.setattr(sys.modules["mbl.localize"], "make_matcher", lambda *a, **k: pytest.fail("the work started"))
+    out = tmp_path / "pose.json"
+    res = runner.invoke(app, ["localize", str(scene.query), "--map", str(scene.map), "--dtm", str(scene.dtm),
+                              "--config", name if content is None and not name.endswith(".toml") else str(path),
+                              "--out", str(out)])
+    assert res.exit_code == 2, res.output
+    text = res.output.strip()
+    assert "\n" not in text and "Traceback" not in text
+    assert text.startswith("error:") and message in text, text
+    assert not out.exists()

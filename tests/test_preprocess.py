@@ -12,7 +12,8 @@ from geoloftr.preprocess import declared_bits, image_bits, normalize_depth, samp
 from martian_cli.fileio import read_json, write_json
 from martian_cli.geotiff import read_geotiff, read_grid, write_geotiff
 from mbl.geometry import open_elevation
-from mbl.localize import LocalizeConfig, _map_reader, _read_window
+from mbl.localize import LocalizeConfig
+from mbl.localize.windows import map_reader, read_window
 from mbl.search import Window
 
 
@@ -87,7 +88,7 @@ def test_a_stored_triplet_is_what_localize_feeds_the_matcher(fake_triplets):
         map_path = renders / "maps" / f"{e['map']}.tif"
         grid = read_grid(map_path)
         elevation = open_elevation(map_path, grid, grid.bounds)
-        feed = _read_window(_map_reader(map_path), grid, Window(*e["window"]), elevation, cfg, uses_depth=True)
+        feed = read_window(map_reader(map_path), grid, Window(*e["window"]), elevation, cfg, uses_depth=True)
         assert isinstance(feed, dict), feed
         assert feed["image"].shape == (height, width)
         np.testing.assert_array_equal(feed["image"], a["image1"])

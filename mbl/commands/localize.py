@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Optional
 
@@ -14,6 +15,7 @@ from .common import az_convention_help, console, parse_floats, parse_sun, user_e
 
 
 def register(app: typer.Typer) -> None:
+    from mbl.localize.config import CONFIGS
     from mbl.matchers import MATCHERS, default_matcher
 
     default = default_matcher()
@@ -31,16 +33,20 @@ def register(app: typer.Typer) -> None:
                                               "render sidecar with a camera block); default: QUERY.json."),
         prior: Optional[str] = typer.Option(None, "--prior", help="Position prior X,Y[,Z] in metres of the map's "
                                             "CRS (Z is recorded only); default: search the whole map."),
-        search_size: float = typer.Option(1000.0, "--search-size", help="Side of the square search area around "
-                                          "the prior, metres."),
+        search_size: Optional[float] = typer.Option(None, "--search-size", help="Side of the square search area "
+                                                    "around the prior, metres (default 1000, or --config's)."),
         prior_sigma: Optional[str] = typer.Option(None, "--prior-sigma", help="Prior standard deviations SX,SY in "
                                                   "metres: search their 3-sigma box instead of --search-size."),
         yaw_prior: Optional[float] = typer.Option(None, "--yaw-prior", help="Query heading prior, degrees clockwise "
                                                   "from north of the image top: the query is turned north-up "
                                                   "before matching."),
-        accept: str = typer.Option("default", "--accept", help="How sure a pose must be to be marked ok: strict, "
-                                   "default or permissive (at most 0.1% / 1% / 5% of ok poses more than 5 m off "
-                                   "on the benchmark; docs/results.md)."),
+        accept: Optional[str] = typer.Option(None, "--accept", help="How sure a pose must be to be marked ok: "
+                                             "strict, default or permissive (at most 0.1% / 1% / 5% of ok poses "
+                                             "more than 5 m off on the benchmark; docs/results.md); default: "
+                                             "default, or --config's."),
+        config: Optional[str] = typer.Option(None, "--config", help="Pipeline settings: a named configuration ("
+                                             f"{', '.join(CONFIGS)}) or a TOML file of LocalizeConfig's fields "
+                                             "(the `config` block of a pose JSON); the flags above override it."),
         matcher: str = typer.Option(default, "--matcher", help=f"One of {', '.join(MATCHERS)}; default "
                                     f"{default_note}."),
         weights: Optional[Path] = typer.Option(None, "--weights", help="Checkpoint file for loftr/geoloftr."),
@@ -71,8 +77,11 @@ def register(app: typer.Typer) -> None:
 
         Exit 0 with status "ok" or "failed" (with its reason); exit 2 on bad input.
         """
-        from mbl.localize import LocalizeConfig, localize
+        from mbl.localize import LocalizeConfig, load_config, localize
 
+        cfg = LocalizeConfig() if config is None else load_config(config)
+        flags = {"search_size_m": search_size, "accept": accept}
+        cfg = replace(cfg, **{k: v for k, v in flags.items() if v is not None})
         when = {k: v for k, v in (("utc", utc), ("date", date), ("lmst", lmst)) if v is not None}
         sun = parse_sun(query_sun, "--query-sun", az_convention)
         if sun is not None and when:
@@ -81,7 +90,7 @@ def register(app: typer.Typer) -> None:
         result = localize(
             query, map_path, dtm=dtm, camera=camera, prior=parse_floats(prior, (2, 3), "--prior"),
             prior_sigma=parse_floats(prior_sigma, 2, "--prior-sigma"), yaw_prior_deg=yaw_prior,
-            matcher=matcher, weights=weights, cache=cache, config=LocalizeConfig(search_size_m=search_size, accept=accept),
+            matcher=matcher, weights=weights, cache=cache, config=cfg,
             out=out_path, viz=viz, progress=True, relight=relight, map_sun=parse_sun(map_sun, "--map-sun", az_convention),
             query_sun=sun if sun is not None else when or None)
         if out_path is None:

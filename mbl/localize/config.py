@@ -1,0 +1,134 @@
+"""`LocalizeConfig`: the pipeline's settings, by name (`CONFIGS`) or from a TOML file (`load_config`).
+
+A TOML file holds the fields of the `config` block a pose JSON records: top-level keys are
+LocalizeConfig's fields, the tables `[plausibility]` and `[relight_config]` its nested ones. Keys left out
+keep the defaults.
+
+    search_size_m = 500.0
+    resize_long_side = 480
+
+    [relight_config]
+    sky = 0.1
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from martian_cli.errors import UserError
+from martian_cli.relight import RelightConfig
+
+from ..acceptance import ACCEPT_LEVELS, Plausibility
+
+
+@dataclass
+class LocalizeConfig:
+    """Pipeline settings; the defaults are the paper's (see shared/facts/loftr_geoloftr.md)."""
+
+    search_size_m: float = 1000.0  # side of the square search area around a prior
+    window_width_px: int = 1024  # map window width in map pixels; height follows the query aspect
+    window_overlap: float = 0.10
+    resize_long_side: int = 640  # query and windows are resized to this long side before matching
+    max_invalid_elevation: float = 0.10  # skip windows with at least this fraction of NaN elevation
+    max_shadow: float = 0.60  # skip windows with at least this fraction of shadow pixels
+    shadow_intensity: int = 5  # 8-bit intensity at or below which a pixel is shadow
+    top_k_per_window: int = 500
+    conf_threshold: float = 0.95  # global confidence threshold, lowered by conf_step ...
+    conf_step: float = 0.05
+    min_matches: int = 100  # ... until at least this many matches remain (or it reaches 0)
+    ransac_iterations: int = 1000
+    ransac_reproj_px: float = 1.5  # in query pixels
+    ransac_confidence: float = 0.999
+    min_inliers: int = 8  # RANSAC-PnP's floor; whether a pose is ok is `accept`'s decision
+    accept: str = "default"  # acceptance level (mbl.acceptance): strict | default | permissive, calibrated
+    # so that at most 0.1% / 1% / 5% of the poses marked ok are more than 5 m off (docs/results.md)
+    plausibility: Plausibility = field(default_factory=Plausibility)
+    batch_size: int = 4  # map windows encoded and matched together (learned matchers)
+    per_pair: bool = False  # the paper's path, for benchmarks: each (query, window) pair through the whole
+    # matcher, the query side recomputed per window, nothing cached
+    min_query_px: int = 64  # smallest query side accepted
+    query_max_shadow: float = 0.95  # a query darker than this is "all shadow"
+    query_min_std: float = 2.0  # a query flatter than this (8-bit levels) is "featureless"
+    relight_margin_m: float = RelightConfig().reach_m  # relight this much map around the windows: cast
+    # shadows and the relight's filters reach in from outside the area (16 m at the defaults)
+    relight_config: RelightConfig = field(default_factory=RelightConfig)
+
+
+# Named configurations: name -> the fields that differ from the defaults.
+CONFIGS: dict[str, dict] = {
+    "default": {},  # the paper's settings
+    "per-pair": {"per_pair": True},  # the paper's own path, for benchmarks against its numbers
+}
+
+
+def load_config(name_or_path: str | os.PathLike) -> LocalizeConfig:
+    """A named configuration (see CONFIGS) or a TOML file (a path ending in .toml, or an existing file)."""
+    text = str(name_or_path)
+    path = Path(text)
+    if path.suffix.lower() != ".toml" and not path.is_file():
+        if text not in CONFIGS:
+            raise UserError(f"--config {text!r}: no such named configuration; choose one of {', '.join(CONFIGS)} "
+                            "or give a .toml file")
+        return config_from_dict(CONFIGS[text], f"configuration {text!r}")
+    if not path.is_file():
+        raise UserError(f"--config {path}: no such config file")
+    try:
+        doc = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise UserError(f"{path}: not valid TOML ({exc})") from None
+    return config_from_dict(doc, str(path))
+
+
+def config_from_dict(values: dict, where: str) -> LocalizeConfig:
+    """LocalizeConfig with `values` (its fields, nested ones as dicts) over the defaults, each checked."""
+    cfg = _replaced(LocalizeConfig(), values, where, "")
+    if cfg.accept not in ACCEPT_LEVELS:
+        raise UserError(f"{where}: accept = {cfg.accept!r}: choose one of {', '.join(ACCEPT_LEVELS)}")
+    cfg.relight_config.validate()
+    return cfg
+
+
+def _replaced(obj, values: dict, where: str, table: str):
+    """`obj` (a dataclass) with `values` in place of its fields; unknown keys and wrong types refused."""
+    names = [f.name for f in dataclasses.fields(obj)]
+    changes = {}
+    for key, value in values.items():
+        name = f"{table}.{key}" if table else key
+        if key not in names:
+            raise UserError(f"{where}: unknown key {name!r}; known{f' in [{table}]' if table else ''}: "
+                            f"{', '.join(names)}")
+        default = getattr(obj, key)
+        if dataclasses.is_dataclass(default):
+            if not isinstance(value, dict):
+                raise UserError(f"{where}: {name} is a table: write it as [{name}]")
+            changes[key] = _replaced(default, value, where, name)
+        else:
+            changes[key] = _typed(value, default, where, name)
+    return dataclasses.replace(obj, **changes)
+
+
+def _typed(value, default, where: str, name: str):
+    """`value` as the type of `default` (an int is a float too; a list of numbers a tuple)."""
+    def number(v) -> bool:
+        return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+    if isinstance(default, bool):
+        ok, want = isinstance(value, bool), "true or false"
+    elif isinstance(default, int):
+        ok, want = isinstance(value, int) and not isinstance(value, bool), "a whole number"
+    elif isinstance(default, float):
+        ok, want = number(value), "a number"
+        value = float(value) if ok else value
+    elif isinstance(default, str):
+        ok, want = isinstance(value, str), "a string"
+    else:  # a tuple of numbers
+        ok, want = isinstance(value, list) and len(value) == len(default) and all(map(number, value)), \
+            f"a list of {len(default)} numbers"
+        value = tuple(float(v) for v in value) if ok else value
+    if not ok:
+        raise UserError(f"{where}: {name} = {value!r}: expected {want}")
+    return value

@@ -1,0 +1,174 @@
+"""Localization's inputs, all checked before any work so bad input fails fast with one line: the query
+image and its camera, the map, the outputs, the prior, and the suns a relight needs."""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from geoloftr.preprocess import image_bits, to_uint8
+from martian_cli.errors import UserError
+from martian_cli.fileio import check_outputs, check_writable, read_json, read_user_json
+from martian_cli.frames import Grid, PinholeCamera, camera_from_dict
+from martian_cli.geotiff import read_grid
+from martian_cli.layout import SITE_JSON, MapFiles, sidecar_of
+from martian_cli.relight import RelightConfig, map_sun_from_metadata
+from martian_cli.sun import check_sun, daytime_sun
+
+from .config import LocalizeConfig
+
+
+@dataclass
+class Inputs:
+    """A query image with its camera and the map it is localized on."""
+
+    image: np.ndarray  # uint8
+    camera: PinholeCamera
+    query_path: Path | None  # None for an array
+    map_path: Path
+    grid: Grid  # the map's
+
+
+def read_inputs(query, map_path: str | os.PathLike, camera, dtm, prior, yaw_prior_deg: float | None,
+                out, viz, cfg: LocalizeConfig) -> Inputs:
+    """The query (path or array), its camera (see `load_camera`) and the map grid, checked against each
+    other and against the outputs (`check_outputs_of`), the prior and the yaw prior."""
+    query_path = None if isinstance(query, np.ndarray) else Path(query)
+    image = to_uint8(query, image_bits(query)) if query_path is None else read_query(query_path)
+    cam = load_camera(camera, query_path)
+    if image.shape != (cam.height, cam.width):
+        raise UserError(f"the camera is {cam.width}x{cam.height} px but the query image is "
+                        f"{image.shape[1]}x{image.shape[0]}; pass the camera of this image")
+    if min(image.shape) < cfg.min_query_px:
+        raise UserError(f"the query is {image.shape[1]}x{image.shape[0]} px; it needs at least "
+                        f"{cfg.min_query_px} px on each side")
+    if yaw_prior_deg is not None and not math.isfinite(yaw_prior_deg):
+        raise UserError(f"--yaw-prior {yaw_prior_deg}: must be a finite heading in degrees (clockwise from north)")
+    map_path = Path(map_path)
+    check_outputs_of(out, viz, query_path, map_path, dtm, camera)
+    grid = read_grid(map_path)
+    if prior is not None and len(prior) not in (2, 3):
+        raise UserError(f"prior {prior}: expected X,Y or X,Y,Z in map-CRS metres")
+    return Inputs(image, cam, query_path, map_path, grid)
+
+
+def read_query(path: str | os.PathLike) -> np.ndarray:
+    """A grayscale query image as uint8 (8/16-bit PNG or TIFF, colour averaged)."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: no such query image")
+    img = cv2.imread(str(path), cv2.IMREAD_ANYDEPTH | cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise UserError(f"{path}: not a readable image (PNG or TIFF expected)")
+    return to_uint8(img, image_bits(img))
+
+
+def load_camera(camera, query_path: str | os.PathLike | None) -> PinholeCamera:
+    """`camera` as a PinholeCamera, a dict, or a JSON path; None: QUERY.json beside the query image."""
+    if isinstance(camera, PinholeCamera):
+        return camera
+    if isinstance(camera, dict):
+        return camera_from_dict(camera, "camera")
+    if camera is None:
+        if query_path is None:
+            raise UserError("no camera given: pass camera=PinholeCamera(...) or a camera JSON")
+        camera = sidecar_of(query_path)
+        if not camera.exists():
+            raise UserError(f"no camera: pass --camera CAM.json (there is no {camera.name} beside the query)")
+    d = read_user_json(camera, "camera JSON")
+    if not isinstance(d, dict):
+        raise UserError(f"{camera}: expected a JSON object with the camera intrinsics")
+    return camera_from_dict(d, str(camera))
+
+
+def check_outputs_of(out, viz, query_path, map_path: Path, dtm, camera) -> None:
+    """--out and --viz must be writable and must not overwrite an input (or an input's sidecar)."""
+    if out is not None:
+        check_writable(out, "--out")
+    if viz is not None:
+        check_writable(viz, "--viz")
+    cam_path = camera if isinstance(camera, (str, os.PathLike)) else None
+    check_outputs({"--out": out, "--viz": viz},
+                  [query_path, map_path, MapFiles.of(map_path).depth, dtm, cam_path])
+
+
+# ------------------------------------------------------------------------------------- the suns
+
+@dataclass
+class RelightSuns:
+    """The two suns of a relight (elevation, compass azimuth; degrees) and where each came from."""
+
+    map_sun: tuple[float, float]
+    map_from: str
+    query_sun: tuple[float, float]
+    query_from: dict
+
+    def to_dict(self) -> dict:
+        """The result's record of them."""
+        return {"map_sun": {"elevation_deg": self.map_sun[0], "azimuth_deg": self.map_sun[1], "source": self.map_from},
+                "query_sun": {"elevation_deg": self.query_sun[0], "azimuth_deg": self.query_sun[1], **self.query_from}}
+
+
+def relight_suns(relight: bool, map_sun, query_sun, inputs: Inputs, rcfg: RelightConfig) -> RelightSuns | None:
+    """Both suns when relighting with `rcfg` (None otherwise); a sun given without relight is refused, not
+    ignored."""
+    if not relight:
+        if map_sun is not None or query_sun is not None:
+            raise UserError("a map or query sun is only used to relight the map: add --relight (relight=True)")
+        return None
+    rcfg.validate()
+    msun, msun_from = resolve_map_sun(inputs.map_path, map_sun)
+    qsun, qsun_from = resolve_query_sun(query_sun, inputs.query_path, inputs.grid)
+    return RelightSuns(msun, msun_from, qsun, qsun_from)
+
+
+def resolve_map_sun(map_path: str | os.PathLike, map_sun=None) -> tuple[tuple[float, float], str]:
+    """The map's acquisition sun (elevation, compass azimuth; degrees) and where it came from."""
+    if map_sun is not None:
+        return check_sun(map_sun, "--map-sun"), "given"
+    sun = map_sun_from_metadata(map_path)
+    if sun is None:
+        raise UserError(f"{map_path}: relighting needs the map's sun and its metadata records none (no sun in "
+                        f"{sidecar_of(map_path).name}, no {SITE_JSON} baked_sun, no PDS3 label); "
+                        "give --map-sun EL,AZ")
+    return sun, f"metadata of {map_path}"
+
+
+def resolve_query_sun(query_sun, query_path: str | os.PathLike | None, grid: Grid) -> tuple[tuple[float, float], dict]:
+    """The flight's sun (elevation, compass azimuth; degrees) and where it came from.
+
+    query_sun: (EL, AZ); or a time, {"utc": ISO 8601} or {"date": YYYY-MM-DD, "lmst": HH:MM[:SS]}, through
+    Mars24 at the map's centre; or None: the "sun" block of the query's render JSON (QUERY.json).
+    """
+    if isinstance(query_sun, dict):
+        return _sun_from_time(query_sun, grid)
+    if query_sun is not None:
+        return check_sun(query_sun, "--query-sun"), {"source": "given"}
+    side = None if query_path is None else sidecar_of(query_path)
+    if side is not None and side.is_file():
+        try:
+            meta = read_json(side)
+        except ValueError as exc:
+            raise UserError(f"{side}: not valid JSON ({exc})") from None
+        sun = meta.get("sun") if isinstance(meta, dict) else None
+        if isinstance(sun, dict) and "elevation_deg" in sun and "azimuth_deg" in sun:
+            return (check_sun((sun["elevation_deg"], sun["azimuth_deg"]), f"{side} sun"),
+                    {"source": f"query render json {side}"})
+    where = f" ({side.name} has no sun block)" if side is not None else ""
+    raise UserError(f"relighting needs the flight's sun: give --query-sun EL,AZ, --utc, or --date with --lmst{where}")
+
+
+def _sun_from_time(when: dict, grid: Grid) -> tuple[tuple[float, float], dict]:
+    unknown = sorted(set(when) - {"utc", "date", "lmst"})
+    if unknown:
+        raise UserError(f"query sun time: unknown keys {unknown}; give {{'utc': ...}} or {{'date': ..., 'lmst': ...}}")
+    lat, lon = (float(v) for v in grid.crs.to_latlon(*grid.center))
+    sun = daytime_sun(lat, lon, utc=when.get("utc"), date=when.get("date"), lmst=when.get("lmst"),
+                      where=f", {lat:.3f} N {lon:.3f} E, the map's centre")
+    return (check_sun(sun.el_az, "query sun"),
+            {"source": "mars24", "utc": sun.when["utc"], "lmst": sun.when["lmst"], "lat_deg": lat, "lon_east_deg": lon})

@@ -1,0 +1,111 @@
+"""The pose: the most confident matches of all windows through RANSAC-PnP, the evidence for and against
+the pose, and the acceptance test's verdict on it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from martian_cli.errors import UserError
+from martian_cli.frames import Grid, PinholeCamera
+
+from ..acceptance import judge, pose_evidence, position_covariance
+from ..geometry import Elevation, PnPResult, solve_pnp
+from .config import LocalizeConfig
+from .windows import WindowMatches
+
+
+@dataclass
+class PoseSolution:
+    """RANSAC-PnP on the matches of `found` that passed the confidence threshold."""
+
+    found: list[WindowMatches]
+    keep: np.ndarray  # over every match of `found`, in order: above the threshold
+    owner_all: np.ndarray  # over every match of `found`: the index of its window in `found`
+    threshold: float
+    pts: np.ndarray  # the kept matches' world points (N, 3)
+    uv: np.ndarray  # the kept matches' original query pixels (N, 2)
+    pnp: PnPResult
+    inliers: np.ndarray  # over the kept matches
+
+    @property
+    def owner(self) -> np.ndarray:
+        """The window index of each kept match."""
+        return self.owner_all[self.keep]
+
+
+def select_confident(conf: np.ndarray, start: float, step: float, min_count: int) -> tuple[np.ndarray, float]:
+    """Mask of conf >= t for the highest t in start, start - step, ... (down to 0) keeping >= min_count."""
+    t = start
+    while t > 1e-9 and np.count_nonzero(conf >= t) < min_count:
+        t -= step
+    t = max(t, 0.0)
+    return conf >= t, round(t, 6)
+
+
+def solve_pose(found: list[WindowMatches], cam: PinholeCamera, cfg: LocalizeConfig) -> PoseSolution:
+    """One global confidence threshold over all windows' matches, then RANSAC-PnP on those above it."""
+    conf = np.concatenate([f.matches.conf for f in found])
+    keep, threshold = select_confident(conf, cfg.conf_threshold, cfg.conf_step, cfg.min_matches)
+    pts = np.concatenate([f.pts_world for f in found])[keep]
+    uv = np.concatenate([f.uv_query for f in found])[keep]
+    owner_all = np.concatenate([np.full(len(f.matches), i) for i, f in enumerate(found)])
+    pnp = solve_pnp(pts, uv, cam, cfg.ransac_iterations, cfg.ransac_reproj_px, cfg.ransac_confidence,
+                    cfg.min_inliers)
+    inliers = pnp.inliers if pnp.inliers is not None else np.zeros(len(uv), bool)
+    return PoseSolution(found, keep, owner_all, threshold, pts, uv, pnp, inliers)
+
+
+def pose_fields(sol: PoseSolution, counts: dict, cam: PinholeCamera, cfg: LocalizeConfig, grid: Grid,
+                elevation: Elevation) -> dict:
+    """What the result says of the matches, the windows they came from and, when RANSAC-PnP found a pose
+    (accepted or not), what speaks for and against it."""
+    owner = sol.owner
+    used = []
+    for i, f in enumerate(sol.found):
+        n_keep = int(np.count_nonzero(owner == i))
+        if n_keep:
+            used.append({**f.window.to_dict(), "num_matches": n_keep,
+                         "num_inliers": int(np.count_nonzero(sol.inliers & (owner == i)))})
+    fields = {"num_matches": len(sol.uv), "num_inliers": int(sol.inliers.sum()),
+              "num_candidates": sum(len(f.matches) for f in sol.found), "conf_threshold_used": sol.threshold,
+              "windows": counts, "windows_used": used}
+    pnp = sol.pnp
+    if pnp.R_world_from_cam is not None:
+        fields["evidence"] = pose_evidence(pnp, sol.pts, sol.uv, owner, cam, cfg.ransac_reproj_px,
+                                           ground_z(grid, elevation, pnp.center_world))
+        cov = position_covariance(pnp.R_world_from_cam, pnp.center_world, sol.pts[sol.inliers], sol.uv[sol.inliers],
+                                  cam)
+        fields["position_covariance_m2"] = None if cov is None else [[float(f"{v:.6g}") for v in r] for r in cov]
+    return fields
+
+
+def verdict(sol: PoseSolution, evidence: dict | None, matcher_label: str, cfg: LocalizeConfig, prior_box,
+            grid: Grid) -> tuple[str | None, dict]:
+    """Why no pose is given (None: one is) and the fields that carry the pose. A pose the acceptance test
+    refuses stays in the result apart from an accepted one, for a user who wants to look."""
+    pnp = sol.pnp
+    if not pnp.ok:
+        return pnp.reason, {}
+    R = [[float(v) for v in row] for row in pnp.R_world_from_cam]
+    C = [float(v) for v in pnp.center_world]
+    refused = judge(evidence, matcher_label, cfg.accept, pnp.center_world, prior_box, cfg.plausibility)
+    if refused:
+        return refused, {"candidate_center_world": C, "candidate_R_world_from_cam": R}
+    lat, lon = grid.crs.to_latlon(pnp.center_world[0], pnp.center_world[1])
+    return None, {"center_world": C, "R_world_from_cam": R, "lat": float(lat), "lon": float(lon),
+                  "reprojection_rms_px": round(pnp.rms_px, 4)}
+
+
+def ground_z(grid: Grid, elevation: Elevation, center_world) -> float | None:
+    """The elevation under a camera centre, where the elevation the localizer read covers it."""
+    col, row = grid.world_to_pixel(float(center_world[0]), float(center_world[1]))
+    col, row = int(round(float(col))), int(round(float(row)))
+    if not (0 <= col < grid.width and 0 <= row < grid.height):
+        return None
+    try:
+        z = float(elevation.window(grid.window(col, row, 1, 1))[0, 0])
+    except (UserError, IndexError, ValueError):
+        return None
+    return z if np.isfinite(z) else None
