@@ -41,43 +41,52 @@ def sidecar_of(path: str | os.PathLike) -> Path:
     return Path(path).with_suffix(".json")
 
 
+def _beside(image: Path, suffix: str) -> Path:
+    return image.with_name(f"{image.stem}{suffix}")
+
+
 @dataclass(frozen=True)
 class MapFiles:
-    """A rendered map's files: the image, the product DTM's depth, the true depth, the sidecar."""
+    """A rendered map's files, named from its image (maps/<name>.tif)."""
 
     image: Path
-    depth: Path
-    truth_depth: Path
-    sidecar: Path
 
-    @classmethod
-    def of(cls, image: str | os.PathLike) -> MapFiles:
-        """The files of the map whose image is `image` (maps/<name>.tif)."""
-        image = Path(image)
-        return cls(image, image.with_name(f"{image.stem}_depth.tif"), image.with_name(f"{image.stem}_truth_depth.tif"),
-                   sidecar_of(image))
+    @property
+    def depth(self) -> Path:
+        """The product DTM's orthographic depth."""
+        return _beside(self.image, "_depth.tif")
+
+    @property
+    def truth_depth(self) -> Path:
+        """The true surface's depth (evaluation only)."""
+        return _beside(self.image, "_truth_depth.tif")
+
+    @property
+    def sidecar(self) -> Path:
+        return sidecar_of(self.image)
 
 
 def map_files(folder: str | os.PathLike, name: str) -> MapFiles:
     """Map `name` of a render folder."""
-    return MapFiles.of(Path(folder) / MAPS / f"{name}.tif")
+    return MapFiles(Path(folder) / MAPS / f"{name}.tif")
 
 
 @dataclass(frozen=True)
 class QueryFiles:
-    """A rendered query's files: the image, its true depth (key 'depth'), the sidecar."""
+    """A rendered query's files, named from its image (queries/<id>.png)."""
 
     image: Path
-    depth: Path
-    sidecar: Path
 
-    @classmethod
-    def of(cls, image: str | os.PathLike) -> QueryFiles:
-        """The files of the query whose image is `image` (queries/<id>.png)."""
-        image = Path(image)
-        return cls(image, image.with_name(f"{image.stem}_depth.npz"), sidecar_of(image))
+    @property
+    def depth(self) -> Path:
+        """Its true depth along the optical axis (key 'depth')."""
+        return _beside(self.image, "_depth.npz")
+
+    @property
+    def sidecar(self) -> Path:
+        return sidecar_of(self.image)
 
 
 def query_files(folder: str | os.PathLike, query_id: str) -> QueryFiles:
     """Query `query_id` of a render folder."""
-    return QueryFiles.of(Path(folder) / QUERIES / f"{query_id}.png")
+    return QueryFiles(Path(folder) / QUERIES / f"{query_id}.png")

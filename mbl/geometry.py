@@ -128,7 +128,7 @@ def open_elevation(map_path: str | os.PathLike, map_grid: Grid, area_bounds,
     if dtm is not None:
         return DtmElevation(dtm, map_grid, area_bounds, z_top)
     map_path = Path(map_path)
-    depth = MapFiles.of(map_path).depth
+    depth = MapFiles(map_path).depth
     if not depth.exists():
         raise UserError(f"{map_path}: no elevation: pass --dtm DTM.tif (the map has no {depth.name} beside it)")
     if z_top is None:

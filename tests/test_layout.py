@@ -11,14 +11,14 @@ def test_a_map_is_four_files_in_maps(tmp_path):
     f = map_files(tmp_path, "map_el40")
     assert (f.image, f.depth, f.truth_depth, f.sidecar) == tuple(
         tmp_path / "maps" / n for n in ("map_el40.tif", "map_el40_depth.tif", "map_el40_truth_depth.tif", "map_el40.json"))
-    assert MapFiles.of(f.image) == f
+    assert MapFiles(f.image) == f
 
 
 def test_a_query_is_three_files_in_queries(tmp_path):
     f = query_files(tmp_path, "obs_0001")
     assert (f.image, f.depth, f.sidecar) == tuple(
         tmp_path / "queries" / n for n in ("obs_0001.png", "obs_0001_depth.npz", "obs_0001.json"))
-    assert QueryFiles.of(f.image) == f
+    assert QueryFiles(f.image) == f
 
 
 def test_sidecars_and_site_layers():

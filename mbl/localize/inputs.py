@@ -94,7 +94,7 @@ def check_outputs_of(out, viz, query_path, map_path: Path, dtm, camera) -> None:
         check_writable(viz, "--viz")
     cam_path = camera if isinstance(camera, (str, os.PathLike)) else None
     check_outputs({"--out": out, "--viz": viz},
-                  [query_path, map_path, MapFiles.of(map_path).depth, dtm, cam_path])
+                  [query_path, map_path, MapFiles(map_path).depth, dtm, cam_path])
 
 
 # ------------------------------------------------------------------------------------- the suns
