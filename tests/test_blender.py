@@ -39,8 +39,13 @@ def lattice():
 
 @pytest.fixture(scope="module")
 def scene(lattice):
+    return _lattice_scene(lattice, samples=16)  # 16: marker centroid noise ~0.05 px
+
+
+def _lattice_scene(lattice, samples: int) -> BlenderScene:
+    """A scene of the lattice's terrain with a marker texel at (0, 0); the newest scene of the process."""
     X, Y, Z = lattice
-    sc = BlenderScene(RenderSettings(samples=16, device="cpu"))  # 16: marker centroid noise ~0.05 px
+    sc = BlenderScene(RenderSettings(samples=samples, device="cpu"))
     albedo = np.full(Z.shape, 0.05)
     albedo[80, 80] = 1.0  # a bright marker texel on the vertex at (0, 0)
     sc.set_terrain(HeightField(Z, -40.0, 40.0, SPACING),
@@ -157,8 +162,9 @@ def test_an_older_scene_refuses_to_render(scene):
         scene.set_sun(10.0, 0.0, 590.0)
 
 
-def test_ctrl_c_during_a_frame_stops_at_its_end(scene):
+def test_ctrl_c_during_a_frame_stops_at_its_end(lattice):
     """Blender swallows a KeyboardInterrupt raised inside its render callbacks; ours must surface."""
+    scene = _lattice_scene(lattice, samples=1)  # its own: the tests above replaced the module's scene
     import os
     import signal
 
