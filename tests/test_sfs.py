@@ -225,6 +225,7 @@ def test_bad_input_is_one_line_exit_2_nothing_written(site, tmp_path):
     assert "--map-sun" in _bad(tmp_path, no_sun, "--dtm", dtm)
     m = write_map(tmp_path, "map", img, grid, (30.0, 270.0))
     assert "horizon" in _bad(tmp_path, m, "--dtm", dtm, "--map-sun", "-5,270")
+    assert "unknown azimuth convention" in _bad(tmp_path, m, "--dtm", dtm, "--map-sun", "30,270", "--az-convention", "east")
     other_crs = Grid(grid.x0, grid.y0, 1.0, 64, 64, MarsCRS(lat_ts_deg=0.0, lon0_deg=10.0))
     write_geotiff(tmp_path / "dtm_crs.tif", read_geotiff(dtm).data, other_crs)
     assert "CRS" in _bad(tmp_path, m, "--dtm", tmp_path / "dtm_crs.tif")

@@ -35,13 +35,17 @@ from ..geometry import open_elevation
 from ..matchers import Matcher, default_matcher, make_matcher
 from ..search import layout_windows, search_area, window_shape, windows_box
 from .config import CONFIGS, LocalizeConfig, load_config
-from .inputs import read_inputs, relight_suns, resolve_map_sun, resolve_query_sun
+from .inputs import (
+    read_inputs,
+    relight_suns,
+    resolve_map_sun,  # mbl.fly.flight imports it from here
+)
 from .picture import draw_matches
 from .pose import pose_fields, solve_pose, verdict
 from .query import prepare, query_problem
 from .windows import map_reader, match_windows, no_match_reason, open_cache, relit_area, window_counts
 
-__all__ = ["CONFIGS", "LocalizeConfig", "load_config", "localize", "resolve_map_sun", "resolve_query_sun"]
+__all__ = ["CONFIGS", "LocalizeConfig", "load_config", "localize", "resolve_map_sun"]
 
 
 def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | None = None, camera=None,
@@ -61,7 +65,7 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
     loftr/geoloftr; cache: folder or FeatureCache for map-window features (and relit areas); out: write
     the result JSON; viz: write a picture of the inlier matches; relight: re-shade the search area to the
     query's sun first (`config.relight_config`); map_sun: (EL, AZ) degrees, default from the map's
-    metadata; query_sun: see `resolve_query_sun`.
+    metadata; query_sun: see `inputs.resolve_query_sun`.
     """
     cfg = config or LocalizeConfig()
     if cfg.accept not in ACCEPT_LEVELS:
