@@ -17,6 +17,7 @@ from .blender import RenderSettings
 from .errors import UserError
 from .fileio import Manifest, parse_shard
 from .frames import MARTIAN_CAMERA, AzConvention, PinholeCamera, camera_from_dict
+from .layout import map_item, query_item
 from .progress import progress_bar
 from .realism import Realism, realism_from_dict
 from .render import (
@@ -206,8 +207,8 @@ def render_dataset(out: str | os.PathLike, cfg: DatasetConfig, shard: str | None
     s = load_site(cfg.site)
     r = SiteRenderer(s, cfg.render)
     grid = r.map_grid(cfg.map_region, cfg.map_res_m)
-    items = [("maps/" + name, "map", sun) for name, sun in map_suns(cfg)]
-    items += [(f"queries/obs_{i:06d}", "obs", i) for i in range(cfg.observations)]
+    items = [(map_item(name), "map", sun) for name, sun in map_suns(cfg)]
+    items += [(query_item(f"obs_{i:06d}"), "obs", i) for i in range(cfg.observations)]
     mine = items[k::n]
     out = Path(out)
     manifest = Manifest(out, f"{k}/{n}", meta={"site": s.name, "site_folder": str(s.folder),

@@ -5,6 +5,7 @@ Every reader and writer builds these names here, so a name changes in one place:
     site folder     site.json, dtm.tif, ortho.tif, truth/surface.tif, truth/albedo.tif
     render folder   maps/<name>.tif, maps/<name>_depth.tif, maps/<name>_truth_depth.tif, maps/<name>.json
                     queries/<id>.png, queries/<id>_depth.npz, queries/<id>.json
+                    manifest.json listing them complete as maps/<name> and queries/<id>
     any image       <name>.json beside <name>.<ext>: its sidecar (a render's metadata, a camera)
 
 The folders one module writes and reads alone keep their names there: the feature cache (mbl.cache),
@@ -90,3 +91,13 @@ class QueryFiles:
 def query_files(folder: str | os.PathLike, query_id: str) -> QueryFiles:
     """Query `query_id` of a render folder."""
     return QueryFiles(Path(folder) / QUERIES / f"{query_id}.png")
+
+
+def map_item(name: str) -> str:
+    """Map `name`'s entry in a render folder's manifest."""
+    return f"{MAPS}/{name}"
+
+
+def query_item(query_id: str) -> str:
+    """Query `query_id`'s entry in a render folder's manifest."""
+    return f"{QUERIES}/{query_id}"

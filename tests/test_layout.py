@@ -4,7 +4,16 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from martian_cli.layout import MapFiles, QueryFiles, map_files, query_files, sidecar_of, site_file
+from martian_cli.layout import (
+    MapFiles,
+    QueryFiles,
+    map_files,
+    map_item,
+    query_files,
+    query_item,
+    sidecar_of,
+    site_file,
+)
 
 
 def test_a_map_is_four_files_in_maps(tmp_path):
@@ -24,3 +33,7 @@ def test_a_query_is_three_files_in_queries(tmp_path):
 def test_sidecars_and_site_layers():
     assert sidecar_of("a/b.tif") == Path("a/b.json") and sidecar_of("q.png") == Path("q.json")
     assert site_file("s", "dtm") == Path("s/dtm.tif") and site_file("s", "truth_surface") == Path("s/truth/surface.tif")
+
+
+def test_a_render_folders_manifest_lists_maps_and_queries_by_folder_and_name():
+    assert (map_item("map_el40"), query_item("obs_000001")) == ("maps/map_el40", "queries/obs_000001")

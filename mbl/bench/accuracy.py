@@ -31,7 +31,7 @@ import numpy as np
 
 from martian_cli.errors import UserError
 from martian_cli.fileio import Manifest, parse_shard, read_json, write_json
-from martian_cli.layout import SITE_JSON, map_files, query_files, sidecar_of, site_file
+from martian_cli.layout import SITE_JSON, map_files, map_item, query_files, query_item, sidecar_of, site_file
 from mbl.cache import FeatureCache
 from mbl.matchers.base import Matcher
 
@@ -162,8 +162,8 @@ class BenchRenders:
 
         manifest = Manifest(self.folder, label, meta={"render": self.spec})
         done = set(manifest.merge()["items"]) if (self.folder / "manifest.d").exists() else set()
-        todo_maps = [s for s in dict.fromkeys(maps) if f"maps/{self.map_name(s)}" not in done]
-        todo_queries = [(s, i) for s, i in dict.fromkeys(queries) if f"queries/{self.query_id(s, i)}" not in done]
+        todo_maps = [s for s in dict.fromkeys(maps) if map_item(self.map_name(s)) not in done]
+        todo_queries = [(s, i) for s, i in dict.fromkeys(queries) if query_item(self.query_id(s, i)) not in done]
         if not todo_maps and not todo_queries:
             return 0
         r = self.renderer()
@@ -177,13 +177,13 @@ class BenchRenders:
             for s in todo_maps:
                 result = r.render_map(s.to_sun(), grid)
                 paths = write_map(self.folder, self.map_name(s), r, s.to_sun(), result)
-                manifest.add(f"maps/{self.map_name(s)}", {"kind": "map", "sun": s.to_dict(),
+                manifest.add(map_item(self.map_name(s)), {"kind": "map", "sun": s.to_dict(),
                                                           "files": [str(q.relative_to(self.folder)) for q in paths]})
                 bar.advance(task, 1)
             for s, i in todo_queries:
                 result = r.render_observation(s.to_sun(), cam, poses[i])
                 paths = write_observation(self.folder, self.query_id(s, i), r, s.to_sun(), cam, poses[i], result)
-                manifest.add(f"queries/{self.query_id(s, i)}", {
+                manifest.add(query_item(self.query_id(s, i)), {
                     "kind": "observation", "sun": s.to_dict(), "altitude_agl": poses[i].altitude_agl,
                     "files": [str(q.relative_to(self.folder)) for q in paths]})
                 bar.advance(task, 1)
