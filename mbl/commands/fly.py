@@ -14,7 +14,7 @@ from .render import DEVICE_HELP, ENGINE_HELP
 
 
 def register(app: typer.Typer) -> None:
-    from mbl.matchers import MATCHERS, default_matcher
+    from mbl.matchers import MATCHERS, MOVED_SUN_MATCHER
 
     @app.command("fly")
     @user_errors
@@ -45,8 +45,9 @@ def register(app: typer.Typer) -> None:
         map_sun: Optional[str] = typer.Option(None, "--map-sun", help="Without --map: the rendered map's sun EL,AZ in "
                                               "degrees (elevation, azimuth clockwise from north) instead of --map-lmst."),
         fix_every: float = typer.Option(100.0, "--fix-every", help="Distance flown between map-based fixes, metres."),
-        matcher: str = typer.Option(default_matcher(), "--matcher", help=f"Matcher of the fixes: one of "
-                                    f"{', '.join(MATCHERS)}."),
+        matcher: str = typer.Option(MOVED_SUN_MATCHER, "--matcher", help=f"Matcher of the fixes: one of "
+                                    f"{', '.join(MATCHERS)}; default {MOVED_SUN_MATCHER}, localize's choice once the "
+                                    "sun has moved (sift is 4-5x faster and right at the map's own sun only)."),
         relight: bool = typer.Option(True, "--relight/--no-relight", help="Re-shade each fix's search area from the "
                                      "map's sun to the flight's before matching (localize's advice when the flight's "
                                      "sun is known)."),

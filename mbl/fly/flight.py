@@ -17,7 +17,7 @@ import datetime as dt
 import json
 import math
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +32,7 @@ from martian_cli.render import MapRequest, SiteRenderer, Sun, check_elevation, m
 from martian_cli.site import Site, load_site, sample_bilinear
 from martian_cli.sun import sun_for
 from mbl.localize import LocalizeConfig, localize, resolve_map_sun
-from mbl.matchers import MATCHERS, default_matcher
+from mbl.matchers import MATCHERS, MOVED_SUN_MATCHER
 
 from .filter import FilterConfig, PositionFilter
 from .outputs import write_outputs
@@ -62,7 +62,7 @@ class FlyConfig:
     sun: tuple[float, float] | None = None  # or a fixed flight sun (elevation, compass azimuth), degrees
     map_lmst: str = "15:00"  # the map fly renders when none is given: imaged this LMST on the same date,
     map_sun: tuple[float, float] | None = None  # or under this sun
-    matcher: str = field(default_factory=default_matcher)
+    matcher: str = MOVED_SUN_MATCHER  # the map's sun is another time of day's: localize's advice then
     relight: bool = True  # localize's advice when the flight's sun is known (it always is here)
     prior_sigmas: float = 3.0  # half-side of the search box in standard deviations of the prediction
     seed: int = 0

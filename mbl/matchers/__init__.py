@@ -56,6 +56,12 @@ def shipped_weights() -> list[Path]:
 DEFAULT_MATCHER = "sift"
 
 
+# What the numbers recommend once the sun has moved (with --relight): DISK+LightGlue on the relit map leads
+# every sun-az, sun-el and martian-day condition (docs/results.md), at about 4-5x SIFT's time per query.
+# `fly` uses it by default: a flight's map is nearly always imaged at another time of day.
+MOVED_SUN_MATCHER = "disk-lg"
+
+
 def default_matcher() -> str:
     """The matcher `localize` uses when none is named (see DEFAULT_MATCHER)."""
     return DEFAULT_MATCHER
@@ -68,4 +74,5 @@ def make_matcher(name: str, weights: str | None = None, device=None) -> Matcher:
     return _BUILDERS[name](name, weights, device)
 
 
-__all__ = ["MATCHERS", "Matcher", "Matches", "default_matcher", "make_matcher", "shipped_weights"]
+__all__ = ["MATCHERS", "MOVED_SUN_MATCHER", "Matcher", "Matches", "default_matcher", "make_matcher",
+           "shipped_weights"]
