@@ -15,6 +15,7 @@ from test_site_cli import assert_one_line_error
 from typer.testing import CliRunner
 
 from martian_cli.blender import RenderSettings
+from martian_cli.errors import UserError
 from martian_cli.fileio import write_json
 from martian_cli.frames import PinholeCamera
 from martian_cli.geotiff import read_grid
@@ -222,6 +223,22 @@ def _bad(site, tmp):
         "drift < 0": (["--vio-drift", "-0.01"], "0 or more"),
         "map without georeferencing": (["--map", str(tmp / "plain.tif")], "no georeferencing"),
     }, common
+
+
+def test_suns_in_the_martian_convention_reach_the_flight_as_compass(site, tmp_path, monkeypatch):
+    import mbl.fly
+
+    seen = {}
+
+    def record(out, **kwargs):
+        seen.update(kwargs["config"].__dict__)
+        raise UserError("recorded")
+
+    monkeypatch.setattr(mbl.fly, "fly", record)
+    args = ["fly", "--site", str(site.folder), "--sun", "40,0", "--map-sun", "30,90", "--out", str(tmp_path / "o")]
+    assert_one_line_error(runner.invoke(app, [*args, "--az-convention", "martian"]), "recorded")
+    assert seen["sun"] == (40.0, 90.0) and seen["map_sun"] == (30.0, 0.0)  # east, north: compass 90, 0
+    assert_one_line_error(runner.invoke(app, [*args, "--az-convention", "polar"]), "unknown azimuth convention")
 
 
 @pytest.mark.parametrize("case", ["plan outside", "altitude low", "altitude high", "fix interval 0",

@@ -9,7 +9,7 @@ import typer
 
 from martian_cli.errors import UserError
 
-from .common import out, parse_floats, parse_size, user_errors
+from .common import az_convention_help, out, parse_size, parse_sun, user_errors
 from .render import DEVICE_HELP, ENGINE_HELP
 
 
@@ -44,6 +44,8 @@ def register(app: typer.Typer) -> None:
                                      "LMST (HH:MM) on --date."),
         map_sun: Optional[str] = typer.Option(None, "--map-sun", help="Without --map: the rendered map's sun EL,AZ in "
                                               "degrees (elevation, azimuth clockwise from north) instead of --map-lmst."),
+        az_convention: str = typer.Option("compass", "--az-convention",
+                                          help=az_convention_help("the AZ of --sun and --map-sun is")),
         fix_every: float = typer.Option(100.0, "--fix-every", help="Distance flown between map-based fixes, metres."),
         matcher: str = typer.Option(MOVED_SUN_MATCHER, "--matcher", help=f"Matcher of the fixes: one of "
                                     f"{', '.join(MATCHERS)}; default {MOVED_SUN_MATCHER}, localize's choice once the "
@@ -79,8 +81,9 @@ def register(app: typer.Typer) -> None:
             raise UserError("give the flight's sun either as --sun EL,AZ or as --date/--lmst, not both")
         base = FlyConfig()
         cfg = replace(base, length_m=length, altitude_m=altitude, speed_m_s=speed, fix_every_m=fix_every,
-                      date=date or base.date, lmst=lmst or base.lmst, sun=parse_floats(sun, 2, "--sun"), map_lmst=map_lmst,
-                      map_sun=parse_floats(map_sun, 2, "--map-sun"), matcher=matcher, relight=relight,
+                      date=date or base.date, lmst=lmst or base.lmst, sun=parse_sun(sun, "--sun", az_convention),
+                      map_lmst=map_lmst, map_sun=parse_sun(map_sun, "--map-sun", az_convention), matcher=matcher,
+                      relight=relight,
                       prior_sigmas=prior_sigma, seed=seed, camera=PinholeCamera.from_lens(w, h, 32.0, 80.0),
                       render=RenderSettings(engine=engine, device=device, samples=samples),
                       vio=replace(VioConfig(), drift=vio_drift), whole_map_fixes=whole_map_fixes)
