@@ -139,7 +139,7 @@ def test_merge_of_shard_copies_equals_the_whole(results, tmp_path):
         (f / "rows" / f"{k}-of-2.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows[k::2]))
         copies.append(f)
     rep = merge_results(copies, tmp_path / "merged" / "sun-el")
-    assert rep["rows"] == 4
+    assert rep["rows"] == 4 and rep["expected_rows"] == 4  # the two conditions run, not all six of sun-el
     assert sorted(map(str, read_csv(tmp_path / "merged" / "sun-el" / "errors.csv"))) == sorted(map(str, whole))
     # a copy from another configuration is refused
     cfg = json.loads((copies[1] / "config.json").read_text())
