@@ -16,11 +16,12 @@ from .common import az_convention_help, console, parse_floats, parse_sun, user_e
 
 def register(app: typer.Typer) -> None:
     from mbl.localize.config import CONFIGS
-    from mbl.matchers import MATCHERS, default_matcher
+    from mbl.matchers import MATCHERS, MOVED_SUN_MATCHER, default_matcher
 
     default = default_matcher()
-    default_note = (f"{default}: the shipped compact Geo-LoFTR is CPU-trained briefly and localizes fewer "
-                    "benchmark queries than SIFT (docs/results.md); pass --matcher geoloftr to use it")
+    default_note = (f"{default}: the cheapest matcher that is right at the map's own sun; once the sun has moved "
+                    f"use {MOVED_SUN_MATCHER} with --relight, which leads every moved-sun benchmark at 4-5x the "
+                    "time (docs/results.md)")
 
     @app.command("localize")
     @user_errors
