@@ -83,7 +83,11 @@ if [ "$STAGE" = relit ]; then  # issue 7's variant: Geo-LoFTR fine-tuned on I_B 
     --out "$R/geoloftr-relit" --init "$R/loftr-aliked/last.pt" --steps 600 --lr 3e-4 --warmup 5 --batch 4 \
     --val-every 50 --val-max 48 --ckpt-every 25 --seed 0
 fi
-if want ship; then  # the best validation checkpoints, model only
-  cp "$R/geoloftr-ft/best.pt" geoloftr/weights/geoloftr_aliked.pt
-  cp "$R/loftr-ft/best.pt" geoloftr/weights/loftr_aliked.pt
+if want ship; then  # the stage-2 pair at its step 300, model only (stage 3 did not beat it: docs/models.md)
+  for pair in "geoloftr-ft geoloftr_aliked" "loftr-ft loftr_aliked"; do
+    read -r run name <<< "$pair"
+    $PY -c "import sys; from geoloftr.checkpoints import load_model, read_checkpoint, save_checkpoint
+c = read_checkpoint(sys.argv[1]); extra = {k: v for k, v in c['extra'].items() if k != 'train'}
+save_checkpoint(sys.argv[2], load_model(sys.argv[1]), c['config_name'], extra)" "$R/$run/step300.pt" "geoloftr/weights/$name.pt"
+  done
 fi
