@@ -27,10 +27,11 @@ from martian_cli.errors import UserError
 from martian_cli.fileio import check_writable, file_is_whole, read_json, write_json
 from martian_cli.frames import MARTIAN_CAMERA, Grid, PinholeCamera
 from martian_cli.geotiff import read_grid
+from martian_cli.layout import MapFiles, map_files, query_files
 from martian_cli.progress import progress_bar
-from martian_cli.render import MapRequest, SiteRenderer, Sun, check_elevation, make_sun, write_map, write_observation
+from martian_cli.render import MapRequest, SiteRenderer, check_elevation, make_sun, write_map, write_observation
 from martian_cli.site import Site, load_site, sample_bilinear
-from martian_cli.sun import sun_for
+from martian_cli.sun import Sun, sun_for
 from mbl.localize import LocalizeConfig, localize, resolve_map_sun
 from mbl.matchers import MATCHERS, MOVED_SUN_MATCHER
 
@@ -105,7 +106,7 @@ def fly(out: str | os.PathLike, site: str | os.PathLike | None = None, map_path:
     s = load_site(site)
     renderer = SiteRenderer(s, cfg.render)
     given_map = map_path is not None
-    map_path = Path(map_path) if given_map else out / "map" / "maps" / f"{MAP_NAME}.tif"
+    map_path = Path(map_path) if given_map else map_files(out / "map", MAP_NAME).image
     grid = _map_grid(s, renderer, map_path if given_map else None)
     if cfg.relight and given_map:
         resolve_map_sun(map_path)  # fails now, not at the first fix, when the map records no sun
@@ -234,8 +235,8 @@ def _claim(out: Path, identity: dict) -> None:
 
 
 def _map_whole(map_path: Path) -> bool:
-    stem = map_path.with_suffix("")
-    return all(file_is_whole(Path(f"{stem}{x}")) for x in (".tif", "_depth.tif", "_truth_depth.tif", ".json"))
+    f = MapFiles(map_path)
+    return all(file_is_whole(p) for p in (f.image, f.depth, f.truth_depth, f.sidecar))
 
 
 def _render_map(renderer: SiteRenderer, grid: Grid, sun: Sun, folder: Path, progress: bool) -> None:
@@ -282,11 +283,12 @@ def _fix(out: Path, renderer: SiteRenderer, map_path: Path, grid: Grid, traj: Tr
          sun: Sun, filt: PositionFilter, cfg: FlyConfig, s: Site) -> dict:
     """Render the observation at the true pose (or reuse it), localize it with the prior, gate, fuse."""
     fid = f"fix_{i:03d}"
-    query = out / "queries" / f"{fid}.png"
+    qf = query_files(out, fid)
+    query = qf.image
     pose = _pose(renderer, traj, k)
     fix = {"id": fid, "k": k, "distance_m": float(traj.distance_m[k]), "true_xy": traj.xy[k].tolist(),
            "sun": [sun.elevation_deg, sun.azimuth_deg]}
-    if not all(file_is_whole(query.with_name(f"{fid}{x}")) for x in (".png", ".json", "_depth.npz")):
+    if not all(file_is_whole(p) for p in (qf.image, qf.sidecar, qf.depth)):
         renderer.start()
         result = renderer.render_observation(sun, cfg.camera, pose)
         write_observation(out, fid, renderer, sun, cfg.camera, pose, result)
@@ -329,7 +331,7 @@ def _localize_cached(path: Path, query: Path, map_path: Path, grid: Grid, cfg: F
                 "yaw_prior_deg": prior["yaw_prior_deg"]}
         if all(r.get(key) == v for key, v in want.items()):
             return r
-    depth = map_path.with_name(f"{map_path.stem}_depth.tif")
+    depth = MapFiles(map_path).depth
     return localize(query, map_path, dtm=None if depth.exists() else s.path("dtm"), matcher=cfg.matcher,
                     config=_localize_config(cfg, grid, altitude_m), out=path, relight=cfg.relight,
                     query_sun=(sun.elevation_deg, sun.azimuth_deg) if cfg.relight else None, **prior)
@@ -339,8 +341,9 @@ def _whole_map(out: Path, map_path: Path, grid: Grid, fixes: list[dict], cfg: Fl
     """The first fixes localized again over the whole map (no position prior), for the time it takes."""
     rows = []
     for fix in fixes[:cfg.whole_map_fixes]:
-        query = out / "queries" / f"{fix['id']}.png"
-        meta = read_json(query.with_suffix(".json"))
+        qf = query_files(out, fix["id"])
+        query = qf.image
+        meta = read_json(qf.sidecar)
         sun = meta["sun"]
         r = _localize_cached(out / "fixes" / f"{fix['id']}_whole_map.json", query, map_path, grid, cfg, s,
                              Sun(sun["elevation_deg"], sun["azimuth_deg"]),
