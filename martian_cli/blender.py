@@ -79,8 +79,9 @@ def _quiet():
 def _interrupt_after_frame():
     """Ctrl-C during a frame stops the command when the frame ends. Blender runs Cycles through its own
     Python callbacks, which catch a KeyboardInterrupt raised inside them and render on to exit 0; so
-    SIGINT only marks the frame here, and the frame's end raises it."""
-    if threading.current_thread() is not threading.main_thread():
+    SIGINT only marks the frame here, and the frame's end raises it. A process that ignores SIGINT (a
+    background job) keeps ignoring it."""
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
         yield
         return
     hits = []

@@ -173,11 +173,15 @@ def test_ctrl_c_during_a_frame_stops_at_its_end(lattice):
     def press_ctrl_c(*_):
         os.kill(os.getpid(), signal.SIGINT)
 
+    outer = signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a terminal (a job may ignore it)
     bpy.app.handlers.render_pre.append(press_ctrl_c)
     try:
         with pytest.raises(KeyboardInterrupt):
             scene.render_ortho(0.0, 0.0, 50.0, 32, 32, 0.5, 200.0)
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # Python's own handler is back
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a background job: Ctrl-C stays ignored
+        assert scene.render_ortho(0.0, 0.0, 50.0, 32, 32, 0.5, 200.0).depth.shape == (32, 32)
     finally:
         bpy.app.handlers.render_pre.remove(press_ctrl_c)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # Python's own handler is back
+        signal.signal(signal.SIGINT, outer)
     assert scene.render_ortho(0.0, 0.0, 50.0, 32, 32, 0.5, 200.0).depth.shape == (32, 32)
