@@ -37,10 +37,14 @@ WRONG_M = 5.0  # a pose farther than this from the truth is a wrong fix (issue 1
 
 @dataclass(frozen=True)
 class Plausibility:
-    """What a pose must be whatever its evidence: a camera where a rotorcraft can be."""
+    """What a pose must be whatever its evidence: a camera where a rotorcraft can be, fixed by more than
+    a patch of the image."""
 
     altitude_m: tuple[float, float] = (10.0, 500.0)  # height above the ground under it (what `fly` allows)
     max_tilt_deg: float = 30.0  # optical axis from nadir; MbL images are taken near nadir
+    # inliers must span this share of the query: from a patch the pose is ill-conditioned (of 305
+    # benchmark poses, 8 of the 21 more than 5 m off fell below 2%, and 1 of the 284 right ones)
+    min_hull_share: float = 0.02
 
 
 def confidence_features(ev: dict) -> np.ndarray:
@@ -88,13 +92,16 @@ def threshold(level: str, matcher: str) -> float:
 
 
 def implausible(ev: dict, plausible: Plausibility = Plausibility()) -> str | None:
-    """Why the pose's camera is not where a rotorcraft can be (None when it is)."""
+    """Why no confidence can make the pose acceptable (None when none of these tests refuses it)."""
     alt = ev.get("altitude_above_ground_m")
     lo, hi = plausible.altitude_m
     if alt is not None and not lo <= alt <= hi:
         return f"implausible pose: {alt:.1f} m above the ground (a flight is {lo:g}-{hi:g} m)"
     if ev["tilt_deg"] > plausible.max_tilt_deg:
         return f"implausible pose: tilted {ev['tilt_deg']:.1f} deg from nadir (at most {plausible.max_tilt_deg:g})"
+    if ev["hull_share"] < plausible.min_hull_share:
+        return (f"ill-conditioned pose: its inliers span {ev['hull_share']:.1%} of the query (at least "
+                f"{plausible.min_hull_share:.0%})")
     return None
 
 

@@ -84,6 +84,7 @@ def _ev(**kw):
     ({"altitude_above_ground_m": 3.0}, "3.0 m above the ground"),
     ({"altitude_above_ground_m": 900.0}, "900.0 m above the ground"),
     ({"tilt_deg": 50.0}, "tilted 50.0 deg"),
+    ({"hull_share": 0.012, "num_inliers": 300, "inlier_ratio": 0.9}, "its inliers span 1.2% of the query"),
 ])
 def test_implausible_poses_are_refused_by_name(change, words):
     reason = judge(_ev(**change), "sift", "permissive")

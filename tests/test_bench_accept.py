@@ -85,7 +85,7 @@ def test_rows_are_judged_by_the_installed_calibration(tmp_path, monkeypatch):
            "levels": {lv: {"*": 0.5} for lv in ("strict", "default", "permissive")}}
     monkeypatch.setattr("mbl.acceptance.calibration", lambda *a: cal)
     strong, weak = _rows(2)
-    strong.update(num_inliers=100, pose_error_m=0.4)
+    strong.update(num_inliers=100, ev_hull_share=0.4, pose_error_m=0.4)
     weak.update(num_inliers=20, status="ok", error_m=0.7)  # ok when it was localized; below 30 inliers now
     folder = _folder(tmp_path, [strong, weak])
     got = {r["query"]: r for r in read_rows(folder)}
