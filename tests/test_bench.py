@@ -105,6 +105,9 @@ def test_rerun_resumes_without_rendering_or_localizing_again(results):
     again = tiny_run(out)
     assert again["rows"] == 0 and again["rendered"] == 0
     assert len(read_rows(out / "sun-el")) == 4
+    # a run of one condition into the folder still reports the other's rows, and expects them
+    one = tiny_run(out, conditions=["el40"])
+    assert one["report"]["rows"] == 4 and one["report"]["expected_rows"] == 4
 
 
 def test_refuses_to_mix_another_configuration(results):

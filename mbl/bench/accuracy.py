@@ -393,7 +393,7 @@ def run_accuracy(experiment: str, out: str | os.PathLike = "results", *, matcher
     count = _localize_units(exp, units, built, renders, lcfg, done, writer, show_progress)
     report = None
     if n == 1:
-        report = write_report(folder, [folder], exp)
+        report = write_report(folder, [folder], exp, asked=tuple(c.key for c in exp.conditions))
     return {"folder": str(folder), "rows": count, "rendered": made, "report": report}
 
 

@@ -50,7 +50,4 @@ def merge_results(folders: list[str | os.PathLike], into: str | os.PathLike | No
             tag = hashlib.sha256(str(f.resolve()).encode()).hexdigest()[:8]
             with atomic_path(dest / "rows" / f"merged-{f.name}-{tag}.jsonl") as tmp:
                 tmp.write_text("".join(json.dumps(r) + "\n" for r in read_rows(f)))
-    # expect the conditions the runs covered (runs may pick some with --conditions), not all the experiment's
-    ran = {r["condition"] for r in read_rows(dest)}
-    exp = get_experiment(base["experiment"])
-    return write_report(dest, [dest], get_experiment(exp.name, [c.key for c in exp.conditions if c.key in ran]))
+    return write_report(dest, [dest], get_experiment(base["experiment"]))

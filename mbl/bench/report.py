@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -14,7 +15,7 @@ from martian_cli.errors import UserError
 from martian_cli.fileio import atomic_path, read_json
 from mbl.acceptance import WRONG_M
 
-from .experiments import AZ_LABEL, PROTOCOLS, Experiment, altitude_bins, in_bin
+from .experiments import AZ_LABEL, PROTOCOLS, Experiment, altitude_bins, get_experiment, in_bin
 from .plots import accuracy_at, accuracy_plot, cdf_plot, display_name, errors_of
 from .rows import ROW_FIELDS, read_rows
 
@@ -59,15 +60,21 @@ def command_of(config: dict, out: Path, experiment: str) -> str:
     return cmd + (f"  (plus library overrides of {', '.join(overrides)})" if overrides else "")
 
 
-def write_report(folder: Path, sources: list[Path], exp: Experiment) -> dict:
+def write_report(folder: Path, sources: list[Path], exp: Experiment, asked: tuple[str, ...] = ()) -> dict:
     """errors.csv, summary.md and the plots of `exp` into `folder`, from the rows of `sources`
-    (the folder itself, or for an analysis such as altitude the folders of its parts)."""
+    (the folder itself, or for an analysis such as altitude the folders of its parts). The report covers
+    the conditions that hold rows and those a run `asked` for: runs may add conditions to a folder
+    one `--conditions` at a time, and a merge asks for none."""
     configs = []
     for src in sources:
         if not (src / "config.json").exists():
             raise UserError(f"{src}: no config.json; it is not a `mars-mbl bench accuracy` results folder")
         configs.append(read_json(src / "config.json"))
     rows = [r for src in sources for r in read_rows(src)]
+    if not exp.parts:
+        covered = {r["condition"] for r in rows} | set(asked)
+        exp = dataclasses.replace(exp, conditions=tuple(c for c in get_experiment(exp.name).conditions
+                                                        if c.key in covered))
     order = {c.key: k for k, c in enumerate(exp.conditions)}
     matchers = list(dict.fromkeys(m for cfg in configs for m in cfg["matchers"]))
     rows.sort(key=lambda r: (r["experiment"], order.get(r["condition"], 0), matchers.index(r["matcher"])
