@@ -47,10 +47,18 @@ def _beside(image: Path, suffix: str) -> Path:
 
 
 @dataclass(frozen=True)
-class MapFiles:
-    """A rendered map's files, named from its image (maps/<name>.tif)."""
+class _RenderFiles:
+    """An image and the files named from it."""
 
     image: Path
+
+    @property
+    def sidecar(self) -> Path:
+        return sidecar_of(self.image)
+
+
+class MapFiles(_RenderFiles):
+    """A rendered map's files, named from its image (maps/<name>.tif)."""
 
     @property
     def depth(self) -> Path:
@@ -62,30 +70,19 @@ class MapFiles:
         """The true surface's depth (evaluation only)."""
         return _beside(self.image, "_truth_depth.tif")
 
-    @property
-    def sidecar(self) -> Path:
-        return sidecar_of(self.image)
-
 
 def map_files(folder: str | os.PathLike, name: str) -> MapFiles:
     """Map `name` of a render folder."""
     return MapFiles(Path(folder) / MAPS / f"{name}.tif")
 
 
-@dataclass(frozen=True)
-class QueryFiles:
+class QueryFiles(_RenderFiles):
     """A rendered query's files, named from its image (queries/<id>.png)."""
-
-    image: Path
 
     @property
     def depth(self) -> Path:
         """Its true depth along the optical axis (key 'depth')."""
         return _beside(self.image, "_depth.npz")
-
-    @property
-    def sidecar(self) -> Path:
-        return sidecar_of(self.image)
 
 
 def query_files(folder: str | os.PathLike, query_id: str) -> QueryFiles:
