@@ -202,6 +202,7 @@ def test_relit_variant_resumes(relit):
     (["--experiment", "sun-el", "--weights", "geoloftr"], "MATCHER=CHECKPOINT"),
     (["--experiment", "sun-el", "--conditions", "el3"], "no condition 'el3'"),
     (["--experiment", "sun-el", "--protocol", "huge"], "unknown protocol"),
+    (["--experiment", "sun-el", "--site-seed", "7"], "seeds below 100 are for training"),
 ])
 def test_bad_accuracy_input_is_one_line_exit_2(tmp_path, args, message):
     r = runner.invoke(app, ["bench", "accuracy", *args, "--out", str(tmp_path)])
@@ -290,6 +291,8 @@ def test_command_of_a_default_run_names_no_overrides():
     config = {"protocol": json.loads(json.dumps(PROTOCOLS["small"].to_dict())), "matchers": ["sift"]}
     assert command_of(config, Path("results"), "sun-el") == ("mars-mbl bench accuracy --experiment sun-el --protocol "
                                                              "small --queries 4 --matchers sift --out results")
+    config["protocol"]["site_seed"] = 101  # another benchmark site is an option of its own
+    assert "--protocol small --site-seed 101 --queries 4" in command_of(config, Path("results"), "sun-el")
     config["protocol"]["altitude_m"] = [20.0, 30.0]
     assert command_of(config, Path("results"), "sun-el").endswith("(plus library overrides of altitude_m)")
 

@@ -54,8 +54,9 @@ def command_of(config: dict, out: Path, experiment: str) -> str:
     """The command line that reproduces a results folder (the protocol's overrides, if any, noted)."""
     p = config["protocol"]
     named = json.loads(json.dumps(PROTOCOLS[p["name"]].to_dict()))  # as stored: tuples become lists
-    overrides = sorted(k for k in p if k != "queries" and p[k] != named[k])
-    cmd = (f"mars-mbl bench accuracy --experiment {experiment} --protocol {p['name']} "
+    overrides = sorted(k for k in p if k not in ("queries", "site_seed") and p[k] != named[k])
+    seed = f"--site-seed {p['site_seed']} " if p["site_seed"] != named["site_seed"] else ""
+    cmd = (f"mars-mbl bench accuracy --experiment {experiment} --protocol {p['name']} {seed}"
            f"--queries {p['queries']} --matchers {','.join(config['matchers'])} --out {out}")
     return cmd + (f"  (plus library overrides of {', '.join(overrides)})" if overrides else "")
 

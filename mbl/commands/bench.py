@@ -63,6 +63,9 @@ def register(app: typer.Typer) -> None:
                                      "condition, each with a whole 1 km^2 search area, for a bigger machine (shard it)."),
         conditions: Optional[str] = typer.Option(None, "--conditions", help="Comma-separated condition keys (e.g. "
                                                  "el2,el40 or az0,az180); default: all."),
+        site_seed: Optional[int] = typer.Option(None, "--site-seed", help="Seed of the synthetic benchmark site "
+                                                "(100 or more: lower seeds are for training and the default site); "
+                                                "default: 100. Another site is another --out."),
         shard: Optional[str] = typer.Option(None, "--shard", help="K/N (0-based) or auto (SLURM/Kubernetes index): "
                                             "run the K-th of N blocks; then `mars-mbl bench merge`."),
         render_only: bool = typer.Option(False, "--render-only", help="Only render this shard's share of the maps "
@@ -78,7 +81,7 @@ def register(app: typer.Typer) -> None:
 
         res = run_accuracy(experiment, out_dir, matchers=_csv(matchers), weights=_pairs(weights), queries=queries,
                            protocol=protocol, conditions=_csv(conditions), shard=shard, render_only=render_only,
-                           threads=threads)
+                           protocol_overrides={"site_seed": site_seed}, threads=threads)
         if render_only:
             console.print(f"rendered {res['rendered']} items into {res['folder']}", highlight=False)
         elif res["report"] is None:
