@@ -365,7 +365,7 @@ def test_python_api_is_exported():
     import mbl
 
     assert callable(mbl.localize) and Path(mbl.__file__).parent.name == "mbl"
-    assert LocalizeConfig().window_width_px == 1024 and LocalizeConfig().min_matches == 100
+    assert LocalizeConfig().window_width_px == 1024 and LocalizeConfig().search_size_m == 1000.0
 
 
 # ------------------------------------------------------------------------ outputs vs inputs (issue 14)
@@ -539,6 +539,7 @@ def test_config_file_sets_the_pipeline_and_flags_override_it(scene, tmp_path):
     assert cfg["search_size_m"] == 80.0 and cfg["resize_long_side"] == 480 and cfg["accept"] == "permissive"
     assert cfg["plausibility"]["altitude_m"] == [5.0, 400.0] and cfg["relight_config"]["sky"] == 0.1
     assert cfg["window_width_px"] == LocalizeConfig().window_width_px  # keys left out keep the defaults
+    assert cfg["min_matches"] == 100 and cfg["top_k_per_window"] == 500  # SIFT's own, the paper's
     c0, r0, c1, r1 = pose["search_area_px"]
     assert c1 - c0 == 320  # --search-size 80 m at 0.25 m/px, not the file's 60 m
     assert_localized(pose, scene)
@@ -557,12 +558,23 @@ def test_a_config_file_reads_back_the_config_a_pose_records(tmp_path):
 
     from mbl.localize import load_config
 
-    cfg = LocalizeConfig(search_size_m=250.0, per_pair=True, accept="strict")
+    cfg = LocalizeConfig(search_size_m=250.0, per_pair=True, accept="strict").for_matcher(Matcher())
     lines = [f"{k} = {json.dumps(v)}" for k, v in asdict(cfg).items() if not isinstance(v, dict)]
     for table in ("plausibility", "relight_config"):
         lines += [f"[{table}]", *(f"{k} = {json.dumps(v)}" for k, v in asdict(cfg)[table].items())]
     (tmp_path / "c.toml").write_text("\n".join(lines))
     assert load_config(tmp_path / "c.toml") == cfg
+
+
+def test_match_selection_is_the_matchers_unless_the_config_sets_it():
+    from mbl.matchers.loftr import LoftrMatcher
+
+    assert LocalizeConfig().min_matches is None  # left to the matcher
+    paper = LocalizeConfig().for_matcher(Matcher())
+    assert (paper.top_k_per_window, paper.min_matches) == (500, 100)
+    learned = LocalizeConfig().for_matcher(LoftrMatcher)
+    assert (learned.top_k_per_window, learned.min_matches) == (2000, 1000)
+    assert LocalizeConfig(min_matches=50).for_matcher(LoftrMatcher).min_matches == 50  # a user's value wins
 
 
 @pytest.mark.parametrize("name, content, message", [
@@ -573,6 +585,7 @@ def test_a_config_file_reads_back_the_config_a_pose_records(tmp_path):
     ("unknown nested key.toml", "[relight_config]\nskies = 0.1", "unknown key 'relight_config.skies'"),
     ("wrong type.toml", 'window_width_px = "wide"', "window_width_px = 'wide': expected a whole number"),
     ("table as value.toml", "plausibility = 3", "plausibility is a table"),
+    ("no matches.toml", "min_matches = 0", "min_matches = 0: expected a whole number >= 1"),
     ("bad level.toml", 'accept = "loose"', "accept = 'loose': choose one of"),
     ("bad relight.toml", "[relight_config]\nsky = 2.0", "sky term 2.0 must be in (0, 1)"),
 ])

@@ -83,6 +83,7 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
     box = windows_box(grid, windows, 0 if suns is None else int(math.ceil(cfg.relight_margin_m / grid.res)))
     elevation = open_elevation(inputs.map_path, grid, box.grid(grid).bounds, dtm)
     m = _matcher(matcher, weights)
+    cfg = cfg.for_matcher(m)
     wc = open_cache(cache, inputs.map_path, m, elevation, cfg, suns, box)
     times["load"] = time.perf_counter() - t_start
 

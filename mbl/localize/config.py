@@ -36,10 +36,11 @@ class LocalizeConfig:
     max_invalid_elevation: float = 0.10  # skip windows with at least this fraction of NaN elevation
     max_shadow: float = 0.60  # skip windows with at least this fraction of shadow pixels
     shadow_intensity: int = 5  # 8-bit intensity at or below which a pixel is shadow
-    top_k_per_window: int = 500
+    top_k_per_window: int | None = None  # None: the matcher's own (`Matcher.top_k_per_window`)
     conf_threshold: float = 0.95  # global confidence threshold, lowered by conf_step ...
     conf_step: float = 0.05
-    min_matches: int = 100  # ... until at least this many matches remain (or it reaches 0)
+    min_matches: int | None = None  # ... until at least this many matches remain (or it reaches 0); None: the
+    # matcher's own (`Matcher.min_matches`: the paper's 100 for keypoint matchers, more for LoFTR/Geo-LoFTR)
     ransac_iterations: int = 1000
     ransac_reproj_px: float = 1.5  # in query pixels
     ransac_confidence: float = 0.999
@@ -56,6 +57,13 @@ class LocalizeConfig:
     relight_margin_m: float = RelightConfig().reach_m  # relight this much map around the windows: cast
     # shadows and the relight's filters reach in from outside the area (16 m at the defaults)
     relight_config: RelightConfig = field(default_factory=RelightConfig)
+
+    def for_matcher(self, m) -> LocalizeConfig:
+        """These settings with the fields left to the matcher (None) taken from `m`: what a result records."""
+        return dataclasses.replace(self, **{k: getattr(m, k) for k in MATCHER_FIELDS if getattr(self, k) is None})
+
+
+MATCHER_FIELDS = ("top_k_per_window", "min_matches")  # None in a config: each matcher's own
 
 
 # Named configurations: name -> the fields that differ from the defaults.
@@ -116,7 +124,9 @@ def _typed(value, default, where: str, name: str):
     def number(v) -> bool:
         return isinstance(v, (int, float)) and not isinstance(v, bool)
 
-    if isinstance(default, bool):
+    if default is None and name in MATCHER_FIELDS:  # left to the matcher: a count when given
+        ok, want = isinstance(value, int) and not isinstance(value, bool) and value >= 1, "a whole number >= 1"
+    elif isinstance(default, bool):
         ok, want = isinstance(value, bool), "true or false"
     elif isinstance(default, int):
         ok, want = isinstance(value, int) and not isinstance(value, bool), "a whole number"

@@ -46,6 +46,11 @@ class Matcher:
     name: str = ""
     uses_depth: bool = False  # True when window features depend on the window's depth
     weights: str | None = None  # what the output reports as the weights used
+    # How many of its matches localization keeps (LocalizeConfig leaves them to the matcher): the best
+    # `top_k_per_window` of each window, then a global confidence threshold lowered until `min_matches`
+    # remain. The paper's 500 and 100 suit matchers whose confidence singles out the right matches.
+    top_k_per_window: int = 500
+    min_matches: int = 100
 
     def identity(self) -> str:
         """Everything the window features depend on besides the window itself (for the cache key)."""

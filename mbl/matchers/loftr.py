@@ -63,6 +63,12 @@ def load_matcher_model(kind: str, path: Path):
 class LoftrMatcher(Matcher):
     """`kind` "loftr" or "geoloftr"; `weights` a checkpoint path (default: the shipped one)."""
 
+    # Our CPU-trained weights spread their dual-softmax confidence thinly: the paper's 100 matches left
+    # RANSAC 10-25 inliers and poses 1-4 m off, where 1000 of the up to 2000 a window gives place them
+    # within 1 m (docs/results.md, "Match selection for the learned matchers")
+    top_k_per_window = 2000
+    min_matches = 1000
+
     def __init__(self, kind: str, weights: str | os.PathLike | None = None, device=None):
         import torch
 
