@@ -9,10 +9,15 @@ surface at the map's resolution (0.25 m), over the pixels where both are defined
                     the share of the true sub-3 m relief energy recovered (negative: more error than relief)
   sub3m_corr        correlation of hp(z) with hp(truth) (how much of that relief is there, noise aside)
   relit_corr        correlation of hillshade(z) with hillshade(truth) under suns the map never saw
-and the solver's cost per km^2 from the refined DTM's record. Draws product / refined / truth, hillshaded
+each over all those pixels and, apart, over the lit ground and the cast shadows of the map's sun (on the
+product DTM, as the solver masks them: there it has no signal and keeps the product), and the solver's cost per km^2 from the refined DTM's record. With `--relit-to NAME` (a map of the same
+folder rendered under the sun a flight would see), also what localization sees: the map relit to that
+sun from each DTM (martian_cli.relight, default configuration, a central crop) against that render,
+as correlation and as band-pass (2-8 px) correlation, the scales a matcher's features see. Draws product / refined / truth, hillshaded
 under a moved sun, side by side on a crop.
 
-    .venv/bin/python -m mbl.bench.sfs_eval RENDERS_SITE_FOLDER MAP_NAME [MAP_NAME ...] [--out docs/results/sfs_eval.json]
+    .venv/bin/python -m mbl.bench.sfs_eval RENDERS_SITE_FOLDER MAP_NAME [MAP_NAME ...] [--relit-to MAP_NAME]
+        [--out docs/results/sfs_eval.json]
 """
 
 from __future__ import annotations
@@ -26,13 +31,13 @@ from scipy import ndimage
 from martian_cli.fileio import read_json, write_json
 from martian_cli.geotiff import read_geotiff, read_grid
 from martian_cli.layout import sidecar_of, site_file
-from martian_cli.shading import hillshade
+from martian_cli.shading import cast_shadows, hillshade
 from martian_cli.site import resample_to
 from martian_cli.synth import DTM_SMOOTH_SIGMA_M
 
 ROOT = Path(__file__).resolve().parents[2]  # the checkout: results and pictures are committed under docs/
 
-MOVED_SUNS = ((10.0, 90.0), (10.0, 0.0), (40.0, 180.0))  # (EL, compass AZ)
+MOVED_SUNS = ((10.0, 90.0), (10.0, 0.0), (40.0, 180.0), (40.0, 270.0))  # (EL, compass AZ); the last: sun-el's queries
 
 
 def metrics(z: np.ndarray, truth: np.ndarray, ok: np.ndarray, res: float) -> dict:
@@ -48,6 +53,25 @@ def metrics(z: np.ndarray, truth: np.ndarray, ok: np.ndarray, res: float) -> dic
         a, b = hillshade(zf, res, el, az)[ok], hillshade(truth, res, el, az)[ok]
         out[f"relit_corr_el{el:g}_az{az:g}"] = float(np.corrcoef(a, b)[0, 1])
     return out
+
+
+def relit_agreement(map_img: np.ndarray, z: np.ndarray, res: float, map_sun, target: np.ndarray, target_sun,
+                    crop_px: int = 1024) -> dict:
+    """The map relit from `z` to `target_sun` against `target` (the render under that sun), on a central crop."""
+    from martian_cli.relight import RelightConfig, relight
+
+    h, w = map_img.shape
+    r0, c0 = max(0, (h - crop_px) // 2), max(0, (w - crop_px) // 2)
+    s = (slice(r0, r0 + crop_px), slice(c0, c0 + crop_px))
+    a = relight(map_img[s], z[s], res, map_sun, target_sun, RelightConfig())[0].astype(np.float32)
+    b = target[s].astype(np.float32)
+    ok = np.isfinite(a) & np.isfinite(b)
+
+    def band(x):
+        return ndimage.gaussian_filter(x, 2.0) - ndimage.gaussian_filter(x, 8.0)
+
+    return {"ncc": float(np.corrcoef(a[ok], b[ok])[0, 1]),
+            "bandpass_ncc": float(np.corrcoef(band(np.where(ok, a, 0))[ok], band(np.where(ok, b, 0))[ok])[0, 1])}
 
 
 def picture(path: Path, panels: dict, res: float, sun=(20.0, 90.0), crop_px: int = 480) -> None:
@@ -76,6 +100,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("renders", type=Path, help="a bench renders site folder (site/, maps/, cache/sfs/)")
     ap.add_argument("maps", nargs="+", help="map names with a refined DTM in cache/sfs/")
+    ap.add_argument("--relit-to", help="a map name of the folder under the flight's sun: score the relit maps")
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "sfs_eval.json")
     ap.add_argument("--pictures", type=Path, default=ROOT / "docs" / "sfs")
     args = ap.parse_args()
@@ -91,15 +116,27 @@ def main() -> None:
         ok = np.isfinite(truth) & np.isfinite(product) & np.isfinite(refined)
         ok = ndimage.binary_erosion(ok, iterations=8)  # keep the edges' differences out
         record = read_json(sidecar_of(refined_path))
+        el, az = record["map_suns"][0]
+        lit = ~cast_shadows(np.where(np.isfinite(product), product, np.nanmean(product)), grid.res, el, az)
+        parts = {"all": ok, "lit": ok & lit, "shadow": ok & ~lit}
         results[name] = {"map_sun": record["map_suns"][0], "pixels": int(ok.sum()),
-                         "product": metrics(product, truth, ok, grid.res),
-                         "refined": metrics(refined, truth, ok, grid.res),
+                         "lit_share": float(parts["lit"].sum() / ok.sum()),
+                         **{dtm: {part: metrics(z, truth, m, grid.res) for part, m in parts.items() if m.any()}
+                            for dtm, z in (("product", product), ("refined", refined))},
                          "seconds_per_km2": record.get("seconds_per_km2"), "solve_seconds": record["solve_seconds"],
                          "tiles": record["tiles"], "km2": record["km2"], "config": record["config"]}
+        if args.relit_to:
+            target_path = args.renders / "maps" / f"{args.relit_to}.tif"
+            target_sun = read_json(sidecar_of(target_path))["sun"]
+            target_sun = (target_sun["elevation_deg"], target_sun["azimuth_deg"])
+            map_img, target = read_geotiff(args.renders / "maps" / f"{name}.tif").data, read_geotiff(target_path).data
+            results[name]["relit_to"] = {"map": args.relit_to, "sun": list(target_sun), **{
+                dtm: relit_agreement(map_img, z, grid.res, (el, az), target, target_sun)
+                for dtm, z in (("product", product), ("refined", refined))}}
         picture(args.pictures / f"{name}.png", {"product DTM": product, "refined (sfs)": refined, "truth": truth},
                 grid.res)
-        print(name, {k: {m: round(v, 3) for m, v in results[name][k].items()} for k in ("product", "refined")},
-              flush=True)
+        print(name, {k: {part: {m: round(v, 3) for m, v in d.items()} for part, d in results[name][k].items()}
+                     for k in ("product", "refined")}, flush=True)
     write_json(args.out, results)
 
 
