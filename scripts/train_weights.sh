@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Rebuild the shipped Geo-LoFTR / LoFTR weights (issue 12) with one command. Every step resumes where it
 # stopped (sites are kept, renders and triplets skip what their manifests list, training takes --resume).
-#   sites | renders | triplets | train | ship | all (default: all, in that order); relit: issue 7's variant
+#   sites | renders | triplets | train | ship | all (default: all, in that order); relit: the relit pair (docs/models.md)
 # Override from the environment: OUT (work folder), JOBS (parallel shards, default 2), STEPS (stage 3).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -44,7 +44,7 @@ if want triplets; then  # 320x240 triplets, each query with 8 maps spread over t
 fi
 train() {  # MODEL CONFIG RUN OPTION...: one thread each, so runs share the CPU side by side; resumes
   local resume=""; [ -f "$3/last.pt" ] && resume="--resume"
-  OMP_NUM_THREADS=1 $MM train --model "$1" --config "$2" --triplets "$OUT/triplets" --out "$3" --batch 4 \
+  OMP_NUM_THREADS=1 $MM train --model "$1" --config "$2" --triplets "${OUT_T:-$OUT/triplets}" --out "$3" --batch 4 \
     --val-every 50 --val-max 48 --ckpt-every 25 --seed 0 "${@:4}" $resume > "$OUT/logs/train-$(basename "$3").log" 2>&1
 }
 R=$OUT/runs
@@ -76,12 +76,16 @@ if want train; then
     --val-every 100 --ckpt-every 25 &
   wait
 fi
-if [ "$STAGE" = relit ]; then  # issue 7's variant: Geo-LoFTR fine-tuned on I_B relit to each query's sun
+if [ "$STAGE" = relit ]; then  # the relit pair: both models of the stage-2 ablation continued on I_B relit
+  # to each query's sun (what `localize --relight` feeds them), the same windows, schedule and seed
   shards triplets-relit $MM make-triplets "${RENDERS[@]}" --out "$OUT/triplets-relit" --size 320x240 \
     --windows-per-query 1 --min-overlap 0.3 --maps-per-query 8 --val-fraction 0.05 --seed 0 --relight
-  OMP_NUM_THREADS=1 $MM train --model geoloftr --config aliked --triplets "$OUT/triplets-relit" \
-    --out "$R/geoloftr-relit" --init "$R/loftr-aliked/last.pt" --steps 600 --lr 3e-4 --warmup 5 --batch 4 \
-    --val-every 50 --val-max 48 --ckpt-every 25 --seed 0
+  T=$OUT/triplets-relit
+  OUT_T=$T train geoloftr aliked "$R/geoloftr-relit" --init "$R/geoloftr-ft/step300.pt" --steps "$STEPS" \
+    --lr 1.5e-4 --geo-lr-scale 10 --gate-lr 0.01 --warmup 5 --val-every 50 --ckpt-every 25 &
+  OUT_T=$T train loftr aliked "$R/loftr-relit" --init "$R/loftr-ft/step300.pt" --steps "$STEPS" --lr 1.5e-4 \
+    --warmup 5 --val-every 50 --ckpt-every 25 &
+  wait
 fi
 if want ship; then  # the stage-2 pair at its step 300, model only (stage 3 did not beat it: docs/models.md)
   for pair in "geoloftr-ft geoloftr_aliked" "loftr-ft loftr_aliked"; do
