@@ -122,6 +122,19 @@ def save_checkpoint(path: str | os.PathLike, model: LoFTR, config_name: str, ext
         torch.save(payload, tmp)
 
 
+MAP_INPUTS = ("plain", "relit")  # what a model's map windows were: as rendered, or relit to the query's sun
+
+
+def map_input_of(triplets_meta: dict) -> str:
+    """The map input of a triplets folder (its manifest's meta): relit when made with --relight."""
+    return "relit" if (triplets_meta.get("relight") or {}).get("enabled") else "plain"
+
+
+def checkpoint_map_input(ckpt: dict) -> str:
+    """The map input our checkpoint was trained on (files from before the marker: plain)."""
+    return (ckpt.get("extra") or {}).get("map_input", "plain")
+
+
 def read_checkpoint(path: str | os.PathLike) -> dict:
     """Our checkpoint as a dict (for 'extra', e.g. optimizer state when resuming)."""
     ckpt = _torch_load(path)

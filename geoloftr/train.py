@@ -44,7 +44,14 @@ from martian_cli.fileio import atomic_path, write_json
 from martian_cli.progress import progress_bar
 
 from .augment import augment, seed_for
-from .checkpoints import GEO_PREFIXES, load_weights, read_checkpoint, save_checkpoint, state_dict_from_file
+from .checkpoints import (
+    GEO_PREFIXES,
+    load_weights,
+    map_input_of,
+    read_checkpoint,
+    save_checkpoint,
+    state_dict_from_file,
+)
 from .config import get_config
 from .losses import loftr_loss
 from .model import build_model
@@ -451,7 +458,8 @@ def _run(cfg: TrainConfig, ckpt: dict | None, out: Path, d: _Dist, train_set, va
 
     def model_extra(metrics: dict) -> dict:
         # the size it trained at: localize resizes to it (the scale the model knows)
-        return {"metrics": metrics, "step": step, "input_size": list(train_set.dataset.meta.get("size", []))}
+        return {"metrics": metrics, "step": step, "input_size": list(train_set.dataset.meta.get("size", [])),
+                "map_input": map_input_of(train_set.dataset.meta)}
 
     def save(path: Path, with_state: bool, metrics: dict) -> None:
         rng = [_rng_state(d.device)]

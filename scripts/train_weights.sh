@@ -87,11 +87,15 @@ if [ "$STAGE" = relit ]; then  # the relit pair: both models of the stage-2 abla
     --warmup 5 --val-every 50 --ckpt-every 25 &
   wait
 fi
-if want ship; then  # the stage-2 pair at its step 300, model only (stage 3 did not beat it: docs/models.md)
-  for pair in "geoloftr-ft geoloftr_aliked" "loftr-ft loftr_aliked"; do
-    read -r run name <<< "$pair"
+if want ship; then  # model only: the stage-2 pair at its step 300 (stage 3 did not beat it: docs/models.md), and
+  # the relit pair (after `relit`) for map windows relit to the query's sun
+  for ship in "geoloftr-ft/step300 geoloftr_aliked plain" "loftr-ft/step300 loftr_aliked plain" \
+              "geoloftr-relit/last geoloftr_aliked_relit relit" "loftr-relit/last loftr_aliked_relit relit"; do
+    read -r run name input <<< "$ship"
+    [ -f "$R/$run.pt" ] || continue
     $PY -c "import sys; from geoloftr.checkpoints import load_model, read_checkpoint, save_checkpoint
 c = read_checkpoint(sys.argv[1]); extra = {k: v for k, v in c['extra'].items() if k != 'train'}
-save_checkpoint(sys.argv[2], load_model(sys.argv[1]), c['config_name'], extra)" "$R/$run/step300.pt" "geoloftr/weights/$name.pt"
+save_checkpoint(sys.argv[2], load_model(sys.argv[1]), c['config_name'], {**extra, 'map_input': sys.argv[3]})" \
+      "$R/$run.pt" "geoloftr/weights/$name.pt" "$input"
   done
 fi

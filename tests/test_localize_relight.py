@@ -221,3 +221,19 @@ def test_bad_relight_input_is_one_line_and_exit_2(lit, tiny_site, tmp_path, case
     assert "\n" not in message and "Traceback" not in message
     assert message.startswith("error:") and text in message, message
     assert not out.exists() and not (cache / "relit").exists()  # nothing half-written
+
+
+def test_a_learned_matcher_on_relit_windows_takes_the_weights_trained_on_them(lit):
+    """`--relight` with geoloftr runs the shipped checkpoint trained on relit windows, plain runs the plain
+    one, and each result names its weights."""
+    from mbl.localize import LocalizeConfig
+    from mbl.matchers.loftr import shipped_checkpoint
+
+    if shipped_checkpoint("geoloftr", relit=True) == shipped_checkpoint("geoloftr"):
+        pytest.skip("no relit geoloftr weights ship")
+    cfg = LocalizeConfig(search_size_m=40.0)  # one window: this is about which weights run
+    plain = localize(lit.query, lit.map, dtm=lit.dtm, matcher="geoloftr", yaw_prior_deg=20.0, config=cfg,
+                     prior=tuple(lit.C[:2]))
+    relit = localize(lit.query, lit.map, dtm=lit.dtm, matcher="geoloftr", yaw_prior_deg=20.0, config=cfg,
+                     prior=tuple(lit.C[:2]), relight=True, query_sun=QUERY_SUN)
+    assert plain["weights"].endswith("geoloftr_aliked.pt") and relit["weights"].endswith("geoloftr_aliked_relit.pt")

@@ -147,6 +147,24 @@ def test_geoloftr_needs_the_window_depth(tmp_path):
         m.encode_windows([texture((64, 64))], [None])
 
 
+def test_relit_map_windows_take_the_weights_trained_on_them(tmp_path, monkeypatch):
+    """With --relight a learned matcher takes the shipped checkpoint trained on relit windows; without, the
+    plain one; a kind with no relit checkpoint keeps its plain one."""
+    from geoloftr.checkpoints import load_model, save_checkpoint
+    from mbl import matchers
+    from mbl.matchers.loftr import shipped_checkpoint
+
+    plain, relit, loftr = tmp_path / "a.pt", tmp_path / "b.pt", tmp_path / "c.pt"
+    tiny_checkpoint(plain, "geoloftr")
+    tiny_checkpoint(loftr, "loftr")
+    save_checkpoint(relit, load_model(plain), "tiny", {"map_input": "relit"})
+    monkeypatch.setattr(matchers, "shipped_weights", lambda: [plain, relit, loftr])
+    assert shipped_checkpoint("geoloftr") == plain and shipped_checkpoint("geoloftr", relit=True) == relit
+    assert shipped_checkpoint("loftr", relit=True) == loftr
+    assert make_matcher("geoloftr", relit=True).weights == str(relit)
+    assert make_matcher("geoloftr", weights=str(plain), relit=True).weights == str(plain)  # a user's choice wins
+
+
 def test_learned_weights_errors(tmp_path):
     with pytest.raises(UserError, match="does not exist"):
         make_matcher("loftr", weights=str(tmp_path / "missing.pt"))

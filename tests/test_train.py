@@ -200,8 +200,9 @@ def test_cli_writes_checkpoints_localize_loads(triplets, tmp_path):
     from geoloftr.checkpoints import read_checkpoint
 
     size = TripletDataset(triplets, "all").meta["size"]
-    for name in ("best.pt", "last.pt"):  # the size the model trained at travels with it
+    for name in ("best.pt", "last.pt"):  # the size the model trained at, and its map input, travel with it
         assert read_checkpoint(run / name)["extra"]["input_size"] == size
+        assert read_checkpoint(run / name)["extra"]["map_input"] == "plain"  # triplets made without --relight
     with open(run / "metrics.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     assert [r["step"] for r in rows] == ["1", "2", "3", "4"]

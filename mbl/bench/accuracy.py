@@ -402,7 +402,7 @@ class Variant:
     """A benchmark matcher: a registry matcher, run on the map as rendered or relit to the query's sun."""
 
     name: str  # what rows, tables and plots call it: sift, sift+relight
-    matcher: Matcher  # shared by a matcher's plain and relit variants
+    matcher: Matcher  # shared by a matcher's relit variants (loftr/geoloftr: the weights for relit maps)
     relight: bool
 
     @property
@@ -420,9 +420,9 @@ def _build_variants(names: list[str], weights: dict[str, str]) -> list[Variant]:
     built, variants = {}, []
     for name in names:
         base, relight = split_variant(name)
-        if base not in built:  # sift and sift+relight share one model
-            built[base] = make_matcher(base, weights.get(base))
-        variants.append(Variant(name, built[base], relight))
+        if (base, relight) not in built:  # NAME+relight and NAME+sfs+relight share one model
+            built[base, relight] = make_matcher(base, weights.get(base), relit=relight)
+        variants.append(Variant(name, built[base, relight], relight))
     return variants
 
 

@@ -106,27 +106,32 @@ def run_sun_val(triplets: str | os.PathLike, out: str | os.PathLike, matchers: d
         rds = _dataset(relit)
         _same_triplets(plain, rds, relit)
         sets.append(("+relight", rds))
-    built = {label: make_matcher(name, weights) for label, (name, weights) in matchers.items()}  # fail early
+    # one matcher per row label, built before any work (it fails early); on relit windows loftr/geoloftr
+    # take the shipped weights trained on relit windows, as `localize --relight` does
+    built = {label + suffix: make_matcher(name, weights, relit=bool(suffix))
+             for suffix, _ in sets for label, (name, weights) in matchers.items()}
     idx = spread(list(range(len(plain))), max_pairs) if max_pairs else list(range(len(plain)))
     out = Path(out)
     done = _earlier_rows(out / "sun_val.json", triplets, relit, len(idx), built)
     rows = [r for rows_of in done.values() for r in rows_of]
     todo = {k: m for k, m in built.items() if k not in done}
     with progress_bar(progress) as bar:
-        task = bar.add_task("pairs x matchers", total=len(idx) * len(todo) * len(sets))
+        task = bar.add_task("pairs x matchers", total=len(idx) * len(todo))
         for suffix, ds in sets:
-            for i in idx if todo else []:
+            labels = [k for k in todo if k in {label + suffix for label in matchers}]
+            for i in idx if labels else []:
                 arrays, e = ds.arrays(i), ds.entries[i]
                 d_az, map_el = _bins(e)
-                for label, m in todo.items():
-                    rows.append({"matcher": label + suffix, "triplet": e["index"], "query": e["query"],
+                for label in labels:
+                    m = todo[label]
+                    rows.append({"matcher": label, "triplet": e["index"], "query": e["query"],
                                  "map": e["map"], "d_az_bin": d_az, "map_el": map_el,
                                  "d_el": e["sun_offset"]["el"], **score_pair(m, arrays)})
                     bar.advance(task)
     by_az = summarize(rows, lambda r: r["d_az_bin"])
     by_el = summarize(rows, lambda r: r["map_el"])
     result = {"triplets": str(triplets), "relit": None if relit is None else str(relit),
-              "matchers": {k: {"name": n, "identity": built[k].identity()} for k, (n, _) in matchers.items()},
+              "matchers": {k: {"name": m.name, "identity": m.identity()} for k, m in built.items()},
               "pairs": len(idx), "rows": rows,
               "by_d_az": {m: {str(b): v for b, v in bins.items()} for m, bins in by_az.items()},
               "by_map_el": {m: {str(b): v for b, v in bins.items()} for m, bins in by_el.items()}}
@@ -149,9 +154,8 @@ def _earlier_rows(path: Path, triplets, relit, pairs: int, built: dict) -> dict[
     keep = {k for k, m in built.items() if old.get("matchers", {}).get(k, {}).get("identity") == m.identity()}
     out: dict[str, list[dict]] = {}
     for r in old.get("rows", []):
-        base = r["matcher"].removesuffix("+relight")
-        if base in keep:
-            out.setdefault(base, []).append(r)
+        if r["matcher"] in keep:
+            out.setdefault(r["matcher"], []).append(r)
     return out
 
 

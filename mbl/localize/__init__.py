@@ -82,7 +82,7 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
     # a relit area reaches past the windows: cast shadows and the relight's filters come in from outside
     box = windows_box(grid, windows, 0 if suns is None else int(math.ceil(cfg.relight_margin_m / grid.res)))
     elevation = open_elevation(inputs.map_path, grid, box.grid(grid).bounds, dtm)
-    m = _matcher(matcher, weights)
+    m = _matcher(matcher, weights, relit=suns is not None)
     cfg = cfg.for_matcher(m)
     wc = open_cache(cache, inputs.map_path, m, elevation, cfg, suns, box)
     times["load"] = time.perf_counter() - t_start
@@ -139,12 +139,12 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
     return _finish(record, times, t_start, out, reason, **pose, **fields)
 
 
-def _matcher(matcher: str | Matcher | None, weights) -> Matcher:
+def _matcher(matcher: str | Matcher | None, weights, relit: bool) -> Matcher:
     if isinstance(matcher, Matcher):
         if weights is not None:
             raise UserError("pass weights when naming the matcher, not with a Matcher instance")
         return matcher
-    return make_matcher(matcher or default_matcher(), None if weights is None else str(weights))
+    return make_matcher(matcher or default_matcher(), None if weights is None else str(weights), relit=relit)
 
 
 def _finish(record: dict, times: dict, t_start: float, out, reason: str | None = None, **fields) -> dict:

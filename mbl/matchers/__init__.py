@@ -9,25 +9,25 @@ from martian_cli.errors import UserError
 from .base import Matcher, Matches
 
 
-def _sift(name: str, weights: str | None, device) -> Matcher:
+def _sift(name: str, weights: str | None, device, relit: bool) -> Matcher:
     from .sift import SiftMatcher  # CPU only: `device` does not apply
 
     return SiftMatcher(weights)
 
 
-def _keypoint_lightglue(name: str, weights: str | None, device) -> Matcher:
+def _keypoint_lightglue(name: str, weights: str | None, device, relit: bool) -> Matcher:
     from .disk_lightglue import KeypointLightGlue
 
     return KeypointLightGlue(name.split("-")[0], weights, device=device)
 
 
-def _loftr(name: str, weights: str | None, device) -> Matcher:
+def _loftr(name: str, weights: str | None, device, relit: bool) -> Matcher:
     from .loftr import LoftrMatcher
 
-    return LoftrMatcher(name, weights, device=device)
+    return LoftrMatcher(name, weights, device=device, relit=relit)
 
 
-# The one table of matchers: registry name -> builder(name, weights, device). The builders import
+# The one table of matchers: registry name -> builder(name, weights, device, relit). The builders import
 # lazily so that naming a matcher does not load torch or kornia.
 _BUILDERS = {
     "geoloftr": _loftr,
@@ -67,11 +67,13 @@ def default_matcher() -> str:
     return DEFAULT_MATCHER
 
 
-def make_matcher(name: str, weights: str | None = None, device=None) -> Matcher:
-    """Build a matcher by registry name; `weights` is a checkpoint path (loftr/geoloftr only)."""
+def make_matcher(name: str, weights: str | None = None, device=None, relit: bool = False) -> Matcher:
+    """Build a matcher by registry name; `weights` is a checkpoint path (loftr/geoloftr only); `relit`: it
+    will see map windows relit to the query's sun (loftr/geoloftr then take the shipped weights trained
+    on such windows, when no `weights` are given)."""
     if name not in _BUILDERS:
         raise UserError(f"unknown matcher {name!r}; choose one of {', '.join(MATCHERS)}")
-    return _BUILDERS[name](name, weights, device)
+    return _BUILDERS[name](name, weights, device, relit)
 
 
 __all__ = ["MATCHERS", "MOVED_SUN_MATCHER", "Matcher", "Matches", "default_matcher", "make_matcher",

@@ -29,16 +29,19 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def shipped_checkpoint(kind: str) -> Path | None:
-    """The shipped checkpoint (geoloftr/weights/*.pt) holding a `kind` model, if any."""
-    from geoloftr.checkpoints import read_checkpoint
+def shipped_checkpoint(kind: str, relit: bool = False) -> Path | None:
+    """The shipped checkpoint (geoloftr/weights/*.pt) holding a `kind` model, if any: with `relit`, the one
+    trained on relit map windows when one ships (what `--relight` feeds it), else the plain one."""
+    from geoloftr.checkpoints import checkpoint_map_input, read_checkpoint
 
     from . import shipped_weights
 
+    found = {}
     for path in shipped_weights():
-        if read_checkpoint(path)["model"] == kind:
-            return path
-    return None
+        ckpt = read_checkpoint(path)
+        if ckpt["model"] == kind:
+            found.setdefault(checkpoint_map_input(ckpt), path)
+    return found.get("relit" if relit else "plain") or found.get("plain")
 
 
 def load_matcher_model(kind: str, path: Path):
@@ -61,7 +64,8 @@ def load_matcher_model(kind: str, path: Path):
 
 
 class LoftrMatcher(Matcher):
-    """`kind` "loftr" or "geoloftr"; `weights` a checkpoint path (default: the shipped one)."""
+    """`kind` "loftr" or "geoloftr"; `weights` a checkpoint path (default: the shipped one, for `relit` map
+    windows the one trained on them)."""
 
     # Our CPU-trained weights spread their dual-softmax confidence thinly: the paper's 100 matches left
     # RANSAC 10-25 inliers and poses 1-4 m off, where 1000 of the up to 2000 a window gives place them
@@ -69,12 +73,12 @@ class LoftrMatcher(Matcher):
     top_k_per_window = 2000
     min_matches = 1000
 
-    def __init__(self, kind: str, weights: str | os.PathLike | None = None, device=None):
+    def __init__(self, kind: str, weights: str | os.PathLike | None = None, device=None, relit: bool = False):
         import torch
 
         self.name = kind
         self.uses_depth = kind == "geoloftr"
-        path = Path(weights) if weights is not None else shipped_checkpoint(kind)
+        path = Path(weights) if weights is not None else shipped_checkpoint(kind, relit)
         if path is None:
             raise UserError(f"no shipped {kind} weights (geoloftr/weights/*.pt); pass --weights CHECKPOINT "
                             "or use --matcher sift")
