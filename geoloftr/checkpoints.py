@@ -122,9 +122,6 @@ def save_checkpoint(path: str | os.PathLike, model: LoFTR, config_name: str, ext
         torch.save(payload, tmp)
 
 
-MAP_INPUTS = ("plain", "relit")  # what a model's map windows were: as rendered, or relit to the query's sun
-
-
 def map_input_of(triplets_meta: dict) -> str:
     """The map input of a triplets folder (its manifest's meta): relit when made with --relight."""
     return "relit" if (triplets_meta.get("relight") or {}).get("enabled") else "plain"

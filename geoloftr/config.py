@@ -55,6 +55,10 @@ class ModelConfig:
     fine_nhead: int = 8
     fine_layers: int = 1
     fine_window: int = 5
+    # At inference the fine heat map's logits are multiplied by this (1: LoFTR's softmax, what training
+    # uses). A briefly trained model's heat map stays flat, which pulls each match towards its window's
+    # centre; ours are calibrated on held-out triplets after training (mbl.bench.fine_sharpness).
+    fine_sharpness: float = 1.0
     # Dual-softmax coarse matching.
     temperature: float = 0.1
     threshold: float = 0.2
@@ -83,6 +87,8 @@ class ModelConfig:
                 raise UserError(f"config {self.name!r}: {what} d_model {d} must divide by nhead {heads} and by 4")
         if self.fine_window % 2 == 0:
             raise UserError(f"config {self.name!r}: fine_window {self.fine_window} must be odd")
+        if not self.fine_sharpness > 0:
+            raise UserError(f"config {self.name!r}: fine_sharpness {self.fine_sharpness} must be > 0")
 
     def as_dict(self) -> dict:
         """Plain types only, for checkpoints loaded with torch.load(weights_only=True)."""

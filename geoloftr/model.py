@@ -120,7 +120,7 @@ class LoFTR(nn.Module):
         self.coarse_matching = CoarseMatching(config)
         self.fine_preprocess = FinePreprocess(kcfg)
         self.loftr_fine = LocalFeatureTransformer(kcfg["fine"])
-        self.fine_matching = FineMatching(config.fine_window)
+        self.fine_matching = FineMatching(config.fine_window, config.fine_sharpness)
 
     # -- the two sides ------------------------------------------------------------------------
     @staticmethod
@@ -368,9 +368,10 @@ def _off_border(mask_c: Tensor | None, hw: tuple[int, int], border: int, bs: int
 class FineMatching(nn.Module):
     """Sub-pixel offset of each match: expectation of the query centre's similarity heat map over the window."""
 
-    def __init__(self, window: int):
+    def __init__(self, window: int, sharpness: float = 1.0):
         super().__init__()
         self.window = window
+        self.sharpness = sharpness  # at inference only (ModelConfig.fine_sharpness)
         # normalised window coordinates (x, y) in -1..1, row-major like the unfolded windows
         lin = torch.linspace(-1.0, 1.0, window)
         grid = torch.stack(torch.meshgrid(lin, lin, indexing="xy"), dim=-1).reshape(-1, 2)
@@ -383,7 +384,8 @@ class FineMatching(nn.Module):
             return _at_least_float32(w1.new_zeros(0, 3))
         centre = w0[:, ww // 2]
         # float32 even under autocast: the offsets become pixel coordinates
-        heat = F.softmax(_at_least_float32(torch.einsum("mc,mrc->mr", centre, w1)) / c**0.5, dim=1)[..., None]
+        scale = (1.0 if self.training else self.sharpness) / c**0.5
+        heat = F.softmax(_at_least_float32(torch.einsum("mc,mrc->mr", centre, w1)) * scale, dim=1)[..., None]
         grid = self.grid.to(heat.dtype)
         mean = (heat * grid).sum(1)  # elementwise: autocast would lower a matmul
         var = (heat * grid**2).sum(1) - mean**2

@@ -215,3 +215,18 @@ def test_autocast_keeps_confidences_and_keypoints_float32(model, pair):
     for k in ("conf_matrix", "expec_f", "mkpts0", "mkpts1", "mconf"):
         assert out[k].dtype == torch.float32, k
     assert len(out["mkpts0"]) > 0
+
+
+def test_fine_sharpness_moves_matches_off_the_window_centre_at_inference_only():
+    """A sharper fine heat map gives offsets of larger magnitude in eval mode and changes nothing in
+    training; a non-positive sharpness is refused."""
+    from geoloftr.model import FineMatching
+
+    torch.manual_seed(0)
+    w0, w1 = torch.randn(50, 25, 8), torch.randn(50, 25, 8)
+    flat, sharp = FineMatching(5).eval(), FineMatching(5, 4.0).eval()
+    r0, r1 = flat(w0, w1), sharp(w0, w1)
+    assert (r1[:, :2].norm(dim=1) > r0[:, :2].norm(dim=1)).float().mean() > 0.9
+    assert torch.equal(sharp.train()(w0, w1), flat.train()(w0, w1))
+    with pytest.raises(UserError, match="fine_sharpness"):
+        get_config("tiny", fine_sharpness=0.0)

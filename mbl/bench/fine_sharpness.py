@@ -1,0 +1,80 @@
+"""Calibrate the fine stage's sharpness of a LoFTR / Geo-LoFTR checkpoint on held-out triplets.
+
+The fine stage places each match at the expectation of a softmax heat map over its 5x5 window. After a
+short training the heat map is still flat, so the expectation is pulled towards the window's centre;
+multiplying its logits by k > 1 at inference (`ModelConfig.fine_sharpness`) undoes part of that, as
+temperature scaling calibrates a classifier. For each k: match precision at 1, 2 and 3 px on a split of
+a triplets folder (the renderer's geometry is the judge); with --write, the checkpoint with the k of the
+best P@1 px in its config (weights unchanged).
+
+    .venv/bin/python -m mbl.bench.fine_sharpness CKPT --triplets FOLDER [--split val] [--ks 1,2,3,4,6] \
+        [--write OUT.pt] [--out docs/results/fine-sharpness/NAME.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from martian_cli.fileio import write_json
+
+
+def precision_by_sharpness(checkpoint: Path, triplets: Path, split: str, ks: list[float]) -> list[dict]:
+    """[{k, matches, p1, p2, p3}] over every triplet of `split`."""
+    import torch
+
+    from geoloftr.checkpoints import read_checkpoint
+    from geoloftr.triplets import TripletDataset
+    from geoloftr.warp import GEOMETRY_KEYS, warp_query_to_window
+    from mbl.matchers import make_matcher
+
+    ds = TripletDataset(triplets, split=split)
+    m = make_matcher(read_checkpoint(checkpoint)["model"], str(checkpoint))
+    rows = []
+    for k in ks:
+        m.model.fine_matching.sharpness = k
+        err = []
+        for i in range(len(ds)):
+            a = ds.arrays(i)
+            depth = np.nan_to_num(a["depth1"].astype(np.float32), nan=0.0) if m.uses_depth else None
+            mt = m.match(a["image0"], a["image1"], depth)
+            if len(mt):
+                geo = {g: torch.from_numpy(np.asarray(a[g], dtype=np.float32)) for g in GEOMETRY_KEYS}
+                uv, valid = warp_query_to_window(geo, torch.from_numpy(mt.kpts_query.astype(np.float32)))
+                err.append(np.linalg.norm(mt.kpts_window - uv.numpy(), axis=1)[valid.numpy()])
+        e = np.concatenate(err) if err else np.zeros(0)
+        rows.append({"k": k, "matches": int(e.size), **{f"p{t}": float((e < t).mean()) if e.size else 0.0
+                                                        for t in (1, 2, 3)}})
+        print(rows[-1], flush=True)
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("checkpoint", type=Path, help="our loftr/geoloftr checkpoint")
+    ap.add_argument("--triplets", type=Path, required=True, help="a triplets folder (relit for a relit model)")
+    ap.add_argument("--split", default="val", help="val (held out by query), train or all")
+    ap.add_argument("--ks", default="1,2,3,4,6", help="comma-separated sharpness values to try")
+    ap.add_argument("--write", type=Path, help="write the checkpoint with the best k here")
+    ap.add_argument("--out", type=Path, help="write the table as JSON here")
+    args = ap.parse_args()
+    rows = precision_by_sharpness(args.checkpoint, args.triplets, args.split, [float(v) for v in args.ks.split(",")])
+    best = max(rows, key=lambda r: r["p1"])
+    if args.out:
+        write_json(args.out, {"checkpoint": str(args.checkpoint), "triplets": str(args.triplets),
+                              "split": args.split, "rows": rows, "best_k": best["k"]})
+    if args.write:
+        from geoloftr.checkpoints import load_model, read_checkpoint, save_checkpoint
+
+        ckpt = read_checkpoint(args.checkpoint)
+        model = load_model(args.checkpoint)
+        model.config = dataclasses.replace(model.config, fine_sharpness=best["k"])
+        save_checkpoint(args.write, model, ckpt["config_name"], ckpt["extra"])
+        print(f"wrote {args.write} with fine_sharpness {best['k']:g}")
+
+
+if __name__ == "__main__":
+    main()
