@@ -97,5 +97,9 @@ if want ship; then  # model only: the stage-2 pair at its step 300 (stage 3 did 
 c = read_checkpoint(sys.argv[1]); extra = {k: v for k, v in c['extra'].items() if k != 'train'}
 save_checkpoint(sys.argv[2], load_model(sys.argv[1]), c['config_name'], {**extra, 'map_input': sys.argv[3]})" \
       "$R/$run.pt" "geoloftr/weights/$name.pt" "$input"
+    # the fine heat map's sharpness, calibrated on held-out triplets of what the model sees (docs/models.md)
+    trip=$OUT/triplets; [ "$input" = relit ] && trip=$OUT/triplets-relit
+    OMP_NUM_THREADS=$JOBS $PY -m mbl.bench.fine_sharpness "geoloftr/weights/$name.pt" --triplets "$trip" --max-pairs 48 \
+      --write "geoloftr/weights/$name.pt" --out "docs/results/fine-sharpness/$name.json"
   done
 fi
