@@ -8,7 +8,7 @@ a triplets folder (the renderer's geometry is the judge); with --write, the chec
 best P@1 px in its config (weights unchanged).
 
     .venv/bin/python -m mbl.bench.fine_sharpness CKPT --triplets FOLDER [--split val] [--ks 1,2,3,4,6] \
-        [--write OUT.pt] [--out docs/results/fine-sharpness/NAME.json]
+        [--max-pairs N] [--write OUT.pt] [--out docs/results/fine-sharpness/NAME.json]
 """
 
 from __future__ import annotations
@@ -22,22 +22,25 @@ import numpy as np
 from martian_cli.fileio import write_json
 
 
-def precision_by_sharpness(checkpoint: Path, triplets: Path, split: str, ks: list[float]) -> list[dict]:
-    """[{k, matches, p1, p2, p3}] over every triplet of `split`."""
+def precision_by_sharpness(checkpoint: Path, triplets: Path, split: str, ks: list[float],
+                           max_pairs: int | None = None) -> list[dict]:
+    """[{k, matches, p1, p2, p3}] over the triplets of `split` (at most `max_pairs`, spread over it)."""
     import torch
 
     from geoloftr.checkpoints import read_checkpoint
+    from geoloftr.train import spread
     from geoloftr.triplets import TripletDataset
     from geoloftr.warp import GEOMETRY_KEYS, warp_query_to_window
     from mbl.matchers import make_matcher
 
     ds = TripletDataset(triplets, split=split)
+    idx = spread(list(range(len(ds))), max_pairs) if max_pairs else list(range(len(ds)))
     m = make_matcher(read_checkpoint(checkpoint)["model"], str(checkpoint))
     rows = []
     for k in ks:
         m.model.fine_matching.sharpness = k
         err = []
-        for i in range(len(ds)):
+        for i in idx:
             a = ds.arrays(i)
             depth = np.nan_to_num(a["depth1"].astype(np.float32), nan=0.0) if m.uses_depth else None
             mt = m.match(a["image0"], a["image1"], depth)
@@ -58,14 +61,16 @@ def main() -> None:
     ap.add_argument("--triplets", type=Path, required=True, help="a triplets folder (relit for a relit model)")
     ap.add_argument("--split", default="val", help="val (held out by query), train or all")
     ap.add_argument("--ks", default="1,2,3,4,6", help="comma-separated sharpness values to try")
+    ap.add_argument("--max-pairs", type=int, help="score at most this many triplets, spread over the split")
     ap.add_argument("--write", type=Path, help="write the checkpoint with the best k here")
     ap.add_argument("--out", type=Path, help="write the table as JSON here")
     args = ap.parse_args()
-    rows = precision_by_sharpness(args.checkpoint, args.triplets, args.split, [float(v) for v in args.ks.split(",")])
+    rows = precision_by_sharpness(args.checkpoint, args.triplets, args.split, [float(v) for v in args.ks.split(",")],
+                                  args.max_pairs)
     best = max(rows, key=lambda r: r["p1"])
     if args.out:
         write_json(args.out, {"checkpoint": str(args.checkpoint), "triplets": str(args.triplets),
-                              "split": args.split, "rows": rows, "best_k": best["k"]})
+                              "split": args.split, "pairs": args.max_pairs, "rows": rows, "best_k": best["k"]})
     if args.write:
         from geoloftr.checkpoints import load_model, read_checkpoint, save_checkpoint
 
