@@ -3,7 +3,7 @@
 The fine stage places each match at the expectation of a softmax heat map over its 5x5 window. After a
 short training the heat map is still flat, so the expectation is pulled towards the window's centre;
 multiplying its logits by k > 1 at inference (`ModelConfig.fine_sharpness`) undoes part of that, as
-temperature scaling calibrates a classifier. For each k: match precision at 1, 2 and 3 px on a split of
+temperature scaling calibrates a classifier. For each k: match precision at 1 and 3 px on a split of
 a triplets folder (the renderer's geometry is the judge); with --write, the checkpoint with the k of the
 best P@1 px in its config (weights unchanged).
 
@@ -17,21 +17,19 @@ import argparse
 import dataclasses
 from pathlib import Path
 
-import numpy as np
-
 from martian_cli.fileio import write_json
 
 
 def precision_by_sharpness(checkpoint: Path, triplets: Path, split: str, ks: list[float],
                            max_pairs: int | None = None) -> list[dict]:
-    """[{k, matches, p1, p2, p3}] over the triplets of `split` (at most `max_pairs`, spread over it)."""
-    import torch
-
+    """[{k, matches, p1, p3}] over the triplets of `split` (at most `max_pairs`, spread over it), each
+    pair scored as `bench sun-val` scores it."""
     from geoloftr.checkpoints import read_checkpoint
     from geoloftr.train import spread
     from geoloftr.triplets import TripletDataset
-    from geoloftr.warp import GEOMETRY_KEYS, warp_query_to_window
     from mbl.matchers import make_matcher
+
+    from .sunval import score_pair
 
     ds = TripletDataset(triplets, split=split)
     idx = spread(list(range(len(ds))), max_pairs) if max_pairs else list(range(len(ds)))
@@ -39,18 +37,10 @@ def precision_by_sharpness(checkpoint: Path, triplets: Path, split: str, ks: lis
     rows = []
     for k in ks:
         m.model.fine_matching.sharpness = k
-        err = []
-        for i in idx:
-            a = ds.arrays(i)
-            depth = np.nan_to_num(a["depth1"].astype(np.float32), nan=0.0) if m.uses_depth else None
-            mt = m.match(a["image0"], a["image1"], depth)
-            if len(mt):
-                geo = {g: torch.from_numpy(np.asarray(a[g], dtype=np.float32)) for g in GEOMETRY_KEYS}
-                uv, valid = warp_query_to_window(geo, torch.from_numpy(mt.kpts_query.astype(np.float32)))
-                err.append(np.linalg.norm(mt.kpts_window - uv.numpy(), axis=1)[valid.numpy()])
-        e = np.concatenate(err) if err else np.zeros(0)
-        rows.append({"k": k, "matches": int(e.size), **{f"p{t}": float((e < t).mean()) if e.size else 0.0
-                                                        for t in (1, 2, 3)}})
+        scores = [score_pair(m, ds.arrays(i)) for i in idx]
+        with_gt = max(sum(s["with_gt"] for s in scores), 1)
+        rows.append({"k": k, "matches": sum(s["with_gt"] for s in scores),
+                     "p1": sum(s["ok1"] for s in scores) / with_gt, "p3": sum(s["ok3"] for s in scores) / with_gt})
         print(rows[-1], flush=True)
     return rows
 
