@@ -26,7 +26,8 @@ from geoloftr.augment import augment, seed_for
 from geoloftr.checkpoints import load_model, read_checkpoint, save_checkpoint
 from geoloftr.config import get_config
 from geoloftr.model import build_model, coarse_cell_pixels
-from geoloftr.train import TrainConfig, drop_map_images, evaluate, lr_factor, param_groups, train
+from geoloftr.recipe import TrainConfig, drop_map_images, lr_factor, param_groups
+from geoloftr.train import evaluate, train
 from geoloftr.triplets import TripletDataset, make_triplets, split_of
 from geoloftr.warp import warp_query_to_window
 from martian_cli.errors import UserError

@@ -41,7 +41,8 @@ def register(app: typer.Typer) -> None:
     ):
         """Train on MARTIAN triplets; validation precision at 1/3 px every --val-every steps. Multi-process:
         torchrun --nproc_per_node=N -m mbl.cli train ..."""
-        from geoloftr.train import TrainConfig, train
+        from geoloftr.recipe import TrainConfig
+        from geoloftr.train import train
 
         last = out_dir / "last.pt"
         if resume and not last.exists():

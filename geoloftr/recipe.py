@@ -1,0 +1,128 @@
+"""What a training run is: its settings (`TrainConfig`), which parameters learn at which rate
+(`param_groups`), the learning-rate schedule (`lr_factor`) and the map-image dropout
+(`drop_map_images`). The loop that carries it out is geoloftr.train."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from martian_cli.errors import UserError
+
+from .checkpoints import GEO_PREFIXES
+from .config import get_config
+
+# The public outdoor LoFTR decays by 0.5 at epochs 8, 12, 16, 20, 24 of 30: the same fractions of the run.
+STEP_MILESTONES = (8 / 30, 12 / 30, 16 / 30, 20 / 30, 24 / 30)
+
+
+@dataclass
+class TrainConfig:
+    """Settings of one run (`mars-mbl train` options); the units are in the comments."""
+
+    triplets: str  # folder made by `mars-mbl make-triplets`
+    out: str  # run folder: last.pt, best.pt, metrics.csv
+    model: str = "geoloftr"  # 'geoloftr' | 'loftr'
+    config: str = "compact"  # named model config (geoloftr.config): compact, full, tiny
+    init: str | None = None  # public LoFTR / Geo-LoFTR file or one of ours to start from
+    steps: int = 2000  # optimizer steps in total
+    batch: int = 4  # triplets per step and process
+    lr: float = 2e-4  # peak learning rate (Geo-LoFTR's fine-tuning rate)
+    # x lr for Geo-LoFTR's depth branch and mergers: a Geo-LoFTR made from a trained LoFTR must grow them
+    # from nothing in a fine-tune's few steps (Adam moves a weight about lr per step, so a gate at lr 3e-4
+    # opens by 0.03 in 100 steps); their gates are also kept out of weight decay
+    geo_lr_scale: float = 1.0
+    # fraction of training map windows shown to Geo-LoFTR by their depth alone (image blanked): the
+    # gated mergers of a Geo-LoFTR made from a LoFTR otherwise stay closed where cells are matched, as
+    # the image already explains the training loss; a blank map image forces matching through depth
+    map_image_dropout: float = 0.0
+    # peak rate of the mergers' scalar gates (None: the depth branch's): a gate that starts closed must
+    # travel O(1), and Adam moves it about its rate per step
+    gate_lr: float | None = None
+    weight_decay: float = 0.1
+    warmup: int | None = None  # linear warm-up steps; None: min(1875, steps // 20)
+    decay: str = "cosine"  # 'cosine' (to 0 at the last step) or 'step' (x0.5 at the public milestones)
+    clip: float = 0.5  # gradient norm clip
+    val_every: int = 250  # steps between validations
+    ckpt_every: int = 250  # steps between checkpoints
+    val_fraction: float | None = None  # None: the folder's split; else re-split queries by this fraction
+    val_max: int = 200  # validate on at most this many held-out triplets (evenly spread)
+    augment: bool = True  # photometric augmentation of both images
+    seed: int = 0
+    workers: int = 0  # data loader processes
+    resume: bool = False  # continue the run in `out` with its saved settings
+    stop_at: int | None = None  # stop after this step (checkpointed); --resume continues
+    amp: bool = True  # mixed precision (GPU only)
+    progress: bool = True
+
+    def check(self) -> None:
+        for name in ("steps", "batch", "val_every", "ckpt_every", "val_max"):
+            if getattr(self, name) <= 0:
+                raise UserError(f"--{name.replace('_', '-')} {getattr(self, name)}: must be a positive integer")
+        if not self.lr > 0 or not math.isfinite(self.lr):
+            raise UserError(f"--lr {self.lr}: must be a positive number")
+        if not self.geo_lr_scale > 0 or not math.isfinite(self.geo_lr_scale):
+            raise UserError(f"--geo-lr-scale {self.geo_lr_scale}: must be a positive number")
+        if self.gate_lr is not None and not (self.gate_lr > 0 and math.isfinite(self.gate_lr)):
+            raise UserError(f"--gate-lr {self.gate_lr}: must be a positive number")
+        if not 0.0 <= self.map_image_dropout < 1.0:
+            raise UserError(f"--map-image-dropout {self.map_image_dropout}: must lie in [0, 1)")
+        if self.map_image_dropout and self.model != "geoloftr":
+            raise UserError("--map-image-dropout needs --model geoloftr: LoFTR has no depth to match through")
+        if self.weight_decay < 0 or self.clip <= 0:
+            raise UserError("--weight-decay must be >= 0 and --clip > 0")
+        if self.warmup is not None and self.warmup < 0:
+            raise UserError(f"--warmup {self.warmup}: must be >= 0 steps")
+        if self.decay not in ("cosine", "step"):
+            raise UserError(f"--decay {self.decay!r}: choose cosine or step")
+        if self.val_fraction is not None and not 0 < self.val_fraction < 1:
+            raise UserError(f"--val-fraction {self.val_fraction}: must lie in (0, 1)")
+        if self.workers < 0:
+            raise UserError(f"--workers {self.workers}: must be >= 0")
+        if self.stop_at is not None and self.stop_at <= 0:
+            raise UserError(f"--stop-at {self.stop_at}: must be a positive step")
+        get_config(self.config)  # unknown names fail here, before anything is written
+        if self.model not in ("geoloftr", "loftr"):
+            raise UserError(f"--model {self.model!r}: choose geoloftr or loftr")
+
+
+# Settings that only steer this invocation; everything else of a resumed run comes from its checkpoint.
+RUNTIME_FIELDS = ("triplets", "out", "resume", "stop_at", "workers", "progress")
+
+
+def param_groups(model: torch.nn.Module, cfg: TrainConfig) -> list[dict]:
+    """AdamW parameter groups: one, or with `geo_lr_scale` != 1 or a `gate_lr` the depth branch and
+    mergers apart at that multiple of the rate, and their gates apart at `gate_lr` without weight decay."""
+    named = list(model.named_parameters())
+    geo = [p for n, p in named if n.startswith(GEO_PREFIXES) and not n.endswith(".gate")]
+    if (cfg.geo_lr_scale == 1.0 and cfg.gate_lr is None) or not geo:
+        return [{"params": [p for _, p in named]}]
+    gates = [p for n, p in named if n.startswith(GEO_PREFIXES) and n.endswith(".gate")]
+    rest = [p for n, p in named if not n.startswith(GEO_PREFIXES)]
+    scaled = cfg.lr * cfg.geo_lr_scale
+    groups = [{"params": rest}, {"params": geo, "lr": scaled}]
+    gate_lr = scaled if cfg.gate_lr is None else cfg.gate_lr
+    return groups + ([{"params": gates, "lr": gate_lr, "weight_decay": 0.0}] if gates else [])
+
+
+def drop_map_images(batch: dict, fraction: float) -> dict:
+    """The batch with each map window's image blanked (zeros) with probability `fraction`, its depth
+    kept; draws from torch's global RNG, which a resumed run restores."""
+    if fraction <= 0:
+        return batch
+    image1 = batch["image1"]
+    drop = torch.rand(image1.shape[0], device=image1.device) < fraction
+    return {**batch, "image1": torch.where(drop.view(-1, *[1] * (image1.dim() - 1)), torch.zeros_like(image1), image1)}
+
+
+def lr_factor(step: int, cfg: TrainConfig) -> float:
+    """Learning-rate multiplier for optimizer step `step` (0-based): linear warm-up, then decay."""
+    warmup = min(1875, cfg.steps // 20) if cfg.warmup is None else cfg.warmup
+    if step < warmup:
+        return (step + 1) / warmup
+    t = (step - warmup) / max(1, cfg.steps - warmup)
+    if cfg.decay == "cosine":
+        return 0.5 * (1 + math.cos(math.pi * min(1.0, t)))
+    return 0.5 ** sum(step >= m * cfg.steps for m in STEP_MILESTONES)
