@@ -160,6 +160,9 @@ CONFIGS: dict[str, ModelConfig] = {
 
 # `compact` with the pretrained ALIKED-n16 image branch (frozen): what 2 CPU cores can train (issue 12).
 CONFIGS["aliked"] = dataclasses.replace(CONFIGS["compact"], name="aliked", backbone="aliked", merger_residual=True)
+# The same model with the ALIKED blocks trained too (at `train --backbone-lr-scale` x the rate): for a
+# fine-tune of an `aliked` checkpoint, whose weights it loads as they are.
+CONFIGS["aliked-tuned"] = dataclasses.replace(CONFIGS["aliked"], name="aliked-tuned", backbone_train="all")
 
 
 def get_config(name: str, **overrides) -> ModelConfig:

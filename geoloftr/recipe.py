@@ -41,6 +41,9 @@ class TrainConfig:
     # peak rate of the mergers' scalar gates (None: the depth branch's): a gate that starts closed must
     # travel O(1), and Adam moves it about its rate per step
     gate_lr: float | None = None
+    # x lr for ALIKED's pretrained blocks when the config trains them (`aliked-tuned`): pretrained
+    # features should move slower than the heads and transformers that learn from scratch
+    backbone_lr_scale: float = 1.0
     weight_decay: float = 0.1
     warmup: int | None = None  # linear warm-up steps; None: min(1875, steps // 20)
     decay: str = "cosine"  # 'cosine' (to 0 at the last step) or 'step' (x0.5 at the public milestones)
@@ -65,6 +68,8 @@ class TrainConfig:
             raise UserError(f"--lr {self.lr}: must be a positive number")
         if not self.geo_lr_scale > 0 or not math.isfinite(self.geo_lr_scale):
             raise UserError(f"--geo-lr-scale {self.geo_lr_scale}: must be a positive number")
+        if not self.backbone_lr_scale > 0 or not math.isfinite(self.backbone_lr_scale):
+            raise UserError(f"--backbone-lr-scale {self.backbone_lr_scale}: must be a positive number")
         if self.gate_lr is not None and not (self.gate_lr > 0 and math.isfinite(self.gate_lr)):
             raise UserError(f"--gate-lr {self.gate_lr}: must be a positive number")
         if not 0.0 <= self.map_image_dropout < 1.0:
@@ -92,19 +97,26 @@ class TrainConfig:
 RUNTIME_FIELDS = ("triplets", "out", "resume", "stop_at", "workers", "progress")
 
 
+PRETRAINED_PREFIXES = ("backbone.block1.", "backbone.block2.", "backbone.block3.")  # ALIKED's blocks
+
+
 def param_groups(model: torch.nn.Module, cfg: TrainConfig) -> list[dict]:
     """AdamW parameter groups: one, or with `geo_lr_scale` != 1 or a `gate_lr` the depth branch and
-    mergers apart at that multiple of the rate, and their gates apart at `gate_lr` without weight decay."""
+    mergers apart at that multiple of the rate, and their gates apart at `gate_lr` without weight decay;
+    with `backbone_lr_scale` != 1 ALIKED's pretrained blocks apart at that multiple (last)."""
     named = list(model.named_parameters())
+    pretrained = [p for n, p in named if n.startswith(PRETRAINED_PREFIXES)] if cfg.backbone_lr_scale != 1.0 else []
+    tail = [{"params": pretrained, "lr": cfg.lr * cfg.backbone_lr_scale}] if pretrained else []
+    named = [(n, p) for n, p in named if not (pretrained and n.startswith(PRETRAINED_PREFIXES))]
     geo = [p for n, p in named if n.startswith(GEO_PREFIXES) and not n.endswith(".gate")]
     if (cfg.geo_lr_scale == 1.0 and cfg.gate_lr is None) or not geo:
-        return [{"params": [p for _, p in named]}]
+        return [{"params": [p for _, p in named]}] + tail
     gates = [p for n, p in named if n.startswith(GEO_PREFIXES) and n.endswith(".gate")]
     rest = [p for n, p in named if not n.startswith(GEO_PREFIXES)]
     scaled = cfg.lr * cfg.geo_lr_scale
     groups = [{"params": rest}, {"params": geo, "lr": scaled}]
     gate_lr = scaled if cfg.gate_lr is None else cfg.gate_lr
-    return groups + ([{"params": gates, "lr": gate_lr, "weight_decay": 0.0}] if gates else [])
+    return groups + ([{"params": gates, "lr": gate_lr, "weight_decay": 0.0}] if gates else []) + tail
 
 
 def drop_map_images(batch: dict, fraction: float) -> dict:

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Rebuild the shipped Geo-LoFTR / LoFTR weights (issue 12) with one command. Every step resumes where it
 # stopped (sites are kept, renders and triplets skip what their manifests list, training takes --resume).
-#   sites | renders | triplets | train | ship | all (default: all, in that order); relit: the relit pair (docs/models.md)
+#   sites | renders | triplets | train | ship | all (default: all, in that order); relit: the relit pair, tuned: it
+#   continued with the ALIKED blocks trained (docs/models.md)
 # Override from the environment: OUT (work folder), JOBS (parallel shards, default 2), STEPS (stage 3).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -85,6 +86,15 @@ if [ "$STAGE" = relit ]; then  # the relit pair: both models of the stage-2 abla
     --lr 1.5e-4 --geo-lr-scale 10 --gate-lr 0.01 --warmup 5 --val-every 50 --ckpt-every 25 &
   OUT_T=$T train loftr aliked "$R/loftr-relit" --init "$R/loftr-ft/step300.pt" --steps "$STEPS" --lr 1.5e-4 \
     --warmup 5 --val-every 50 --ckpt-every 25 &
+  wait
+fi
+if [ "$STAGE" = tuned ]; then  # the relit pair continued with ALIKED's pretrained blocks trained too, at 0.3x the
+  # rate (config aliked-tuned): the fine stage's precision is what limits the relit pair (docs/models.md)
+  T=$OUT/triplets-relit
+  OUT_T=$T train geoloftr aliked-tuned "$R/geoloftr-tuned" --init "$R/geoloftr-relit/last.pt" --steps "$STEPS" \
+    --lr 1e-4 --backbone-lr-scale 0.3 --geo-lr-scale 10 --gate-lr 0.01 --warmup 10 --val-every 50 --ckpt-every 25 &
+  OUT_T=$T train loftr aliked-tuned "$R/loftr-tuned" --init "$R/loftr-relit/last.pt" --steps "$STEPS" --lr 1e-4 \
+    --backbone-lr-scale 0.3 --warmup 10 --val-every 50 --ckpt-every 25 &
   wait
 fi
 if want ship; then  # model only: the stage-2 pair at its step 300 (stage 3 did not beat it: docs/models.md), and

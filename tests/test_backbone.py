@@ -30,8 +30,15 @@ def test_pretrained_blocks_are_frozen_and_keep_their_statistics():
     assert not bb.block2.training and bb.head_coarse.training
     coarse, fine = bb(torch.rand(2, 1, 48, 64))
     assert coarse.shape == (2, 128, 6, 8) and fine.shape == (2, 64, 24, 32)
-    trained = AlikedBackbone(get_config("aliked", backbone_train="all"))
+    trained = AlikedBackbone(get_config("aliked-tuned")).train()
     assert all(p.requires_grad for p in trained.block3.parameters())
+    # trained on batches of 4 windows, the blocks still normalise with their pretrained statistics
+    assert not trained.block2.training
+    before = trained.block2.bn1.running_mean.clone()
+    coarse, _ = trained(torch.rand(2, 1, 48, 64))
+    coarse.sum().backward()
+    assert trained.block2.conv1.weight.grad is not None
+    torch.testing.assert_close(trained.block2.bn1.running_mean, before)
 
 
 def test_aliked_models_round_trip_through_checkpoints(tmp_path):

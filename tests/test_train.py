@@ -139,6 +139,21 @@ def test_geo_lr_scale_speeds_up_the_depth_branch_and_mergers_only():
     assert [g.get("lr") for g in gated] == [None, pytest.approx(1e-3), 0.05] and gated[2]["weight_decay"] == 0.0
 
 
+def test_backbone_lr_scale_slows_the_pretrained_blocks_only():
+    geo = build_model("geoloftr", get_config("aliked-tuned"), pretrained=False)
+    cfg = TrainConfig(triplets="t", out="o", lr=1e-3, geo_lr_scale=10, backbone_lr_scale=0.3)
+    groups = param_groups(geo, cfg)
+    names = {id(p): n for n, p in geo.named_parameters()}
+    blocks = [names[id(p)] for p in groups[-1]["params"]]
+    assert groups[-1]["lr"] == pytest.approx(3e-4)
+    assert blocks and all(n.startswith(("backbone.block1.", "backbone.block2.", "backbone.block3.")) for n in blocks)
+    assert [g.get("lr") for g in groups[:2]] == [None, pytest.approx(1e-2)]  # the rest as without the option
+    assert sum(len(g["params"]) for g in groups) == len(list(geo.parameters()))
+    assert len(param_groups(geo, TrainConfig(triplets="t", out="o"))) == 1
+    with pytest.raises(UserError, match="--backbone-lr-scale"):
+        TrainConfig(triplets="t", out="o", config="aliked-tuned", backbone_lr_scale=0).check()
+
+
 def test_map_image_dropout_blanks_whole_map_images_and_keeps_their_depth():
     torch.manual_seed(0)
     batch = {"image0": torch.rand(64, 1, 8, 8), "image1": torch.rand(64, 1, 8, 8) + 0.1,
