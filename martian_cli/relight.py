@@ -38,10 +38,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 from scipy import fft as sp_fft
-from scipy import ndimage
 
 from .errors import UserError
 from .fileio import check_outputs, check_writable, read_json
+from .filters import fill_nearest, gaussian_blur, normalized_blur
 from .frames import sun_direction
 from .geotiff import check_elevation_raster, read_geotiff, read_grid, write_geotiff
 from .layout import SITE_FILES, SITE_JSON, sidecar_of
@@ -134,27 +134,6 @@ def _block_mean(a: np.ndarray, f: int, fn=None) -> np.ndarray:
     return out
 
 
-def _fill_nearest(a: np.ndarray) -> np.ndarray:
-    """NaNs replaced by the nearest finite value."""
-    bad = ~np.isfinite(a)
-    if not bad.any():
-        return a
-    idx = ndimage.distance_transform_edt(bad, return_distances=False, return_indices=True)
-    return a[tuple(idx)]
-
-
-def _blur(a: np.ndarray, sigma_px: float) -> np.ndarray:
-    if sigma_px <= 0:
-        return a
-    return cv2.GaussianBlur(a, (0, 0), sigma_px, borderType=cv2.BORDER_REPLICATE)
-
-
-def _nblur(values: np.ndarray, weight: np.ndarray, sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
-    """Weighted Gaussian mean of `values` (normalised convolution) and the local weight density."""
-    den = _blur(weight, sigma_px)
-    return _blur(values * weight, sigma_px) / np.maximum(den, 1e-6), den
-
-
 def _upsample(a: np.ndarray, f: int, rows: slice, cols: slice) -> np.ndarray:
     """Bilinear values of a coarse field (f fine pixels per coarse pixel) at fine rows x cols."""
     r = (np.arange(rows.start, rows.stop, dtype=np.float32) + 0.5) / f - 0.5
@@ -211,25 +190,25 @@ def _dtm_fields(z, hole, Lc, res, map_sun, target_sun, cfg: RelightConfig, f: in
     # keep-HF mode applies only the low frequencies of the ratio; in hf_relight mode the map's
     # high frequencies are relit on the map side, after the DTM's own shading is divided out
     split_px = 0.0 if cfg.hf_relight else cfg.split_sigma_m / res
-    delta = _blur(log_t - log_m, split_px)
+    delta = gaussian_blur(log_t - log_m, split_px)
     if not cfg.shadows:
         return _Fields(f, delta.astype(np.float32), w.astype(np.float32), log_m.astype(np.float32))
 
     # target: cast shadows applied sharp, with the penumbra that the DTM's height error casts
-    lit_t = _blur((~cast_t).astype(np.float32), _penumbra_px(cfg, el_t, res))
-    direct_t_low = np.maximum(_blur(np.exp(log_t) - sky, split_px), 0.0)
+    lit_t = gaussian_blur((~cast_t).astype(np.float32), _penumbra_px(cfg, el_t, res))
+    direct_t_low = np.maximum(gaussian_blur(np.exp(log_t) - sky, split_px), 0.0)
     delta = delta + (1.0 - keep) * (np.log(direct_t_low * lit_t + sky) - np.log(direct_t_low + sky))
     conf = w * (1.0 - 2.0 * (1.0 - keep) * lit_t * (1.0 - lit_t))  # halved in the middle of a penumbra
 
     # map: the local albedo of lit ground (not in the DTM's cast or self shadows), to test for and
     # fill the image's shadows with
-    lit_m = _blur((~cast_m).astype(np.float32), _penumbra_px(cfg, el_m, res))
+    lit_m = gaussian_blur((~cast_m).astype(np.float32), _penumbra_px(cfg, el_m, res))
     lit_m = lit_m * np.clip(direct_m / (2.0 * sky), 0.0, 1.0)
     albedo = Lc - log_m  # log albedo where lit
     fill_px = cfg.fill_sigma_m / res
     lit_w = lit_m * lit_m * np.maximum(w, 0.05)
-    a_local, density = _nblur(albedo, lit_w, fill_px)
-    a_wide, _ = _nblur(albedo, lit_w, 8.0 * fill_px)  # for shadows much wider than the fill scale
+    a_local, density = normalized_blur(albedo, lit_w, fill_px)
+    a_wide, _ = normalized_blur(albedo, lit_w, 8.0 * fill_px)  # for shadows much wider than the fill scale
     a_fill = np.where(density > 0.05, a_local, a_wide)
     return _Fields(f, delta.astype(np.float32), conf.astype(np.float32), log_m.astype(np.float32),
                    a_fill.astype(np.float32))
@@ -287,7 +266,7 @@ def _unshadow(L, fl: _Fields, rows, cols, thr, cfg: RelightConfig, res_m: float)
     dark = ((L - log_m - albedo) < thr).astype(np.float32)
     # a rock's shadow is compact: drop isolated dark pixels (noise, dark albedo speckle)
     s = cv2.morphologyEx(dark, cv2.MORPH_OPEN, np.ones((2, 2), np.uint8))
-    L_shadow, _ = _nblur(L, s + 1e-3, cfg.fill_sigma_m / res_m / 2.0)  # the shadow's own mean brightness
+    L_shadow, _ = normalized_blur(L, s + 1e-3, cfg.fill_sigma_m / res_m / 2.0)  # the shadow's own mean brightness
     filled = albedo + log_m + (L - L_shadow)  # lit albedo and shading, the shadow's texture kept
     return (1.0 - s) * L + s * filled, s
 
@@ -376,8 +355,8 @@ def relight(map_img: np.ndarray, dtm_on_map_grid: np.ndarray, res_m: float, map_
     res = res_m * f
     z = _block_mean(dtm, f)
     hole = ~np.isfinite(z)
-    z = _fill_nearest(z)
-    z = _blur(z - np.float32(z.mean()), cfg.dtm_sigma_m / res)  # relative heights keep float32 precision
+    z = fill_nearest(z)
+    z = gaussian_blur(z - np.float32(z.mean()), cfg.dtm_sigma_m / res)  # relative heights keep float32 precision
     Lc = _block_mean(img, f, log_img) if cfg.shadows else None
     # near-identical suns: the map's own shadows are still right (and relighting to the map's sun is
     # the identity); the shadow step fades in as the suns part
@@ -403,7 +382,7 @@ def relight(map_img: np.ndarray, dtm_on_map_grid: np.ndarray, res_m: float, map_
         if not cfg.hf_relight:
             return out, None, shadow
         albedo = L - _upsample(fields.log_m, f, rows, cols)  # what the DTM's shading does not explain
-        return out, albedo - _blur(albedo, split_px), shadow
+        return out, albedo - gaussian_blur(albedo, split_px), shadow
 
     params = None
     if cfg.hf_relight:

@@ -24,6 +24,7 @@ from scipy import ndimage
 from .blender import BlenderScene, HeightField, RenderSettings, Texture
 from .errors import UserError
 from .fileio import atomic_path, write_json
+from .filters import fill_nearest
 from .frames import (
     MARTIAN_CAMERA,
     AzConvention,
@@ -143,9 +144,7 @@ def sample_lattice(raster: Raster, bounds, spacing: float) -> HeightField:
     nan = ~np.isfinite(sub)
     z = np.full((len(rows), len(cols)), np.nan, np.float32)
     if not nan.all():
-        if nan.any():  # fill holes with the nearest value so filters and splines stay finite
-            idx = ndimage.distance_transform_edt(nan, return_distances=False, return_indices=True)
-            sub = sub[tuple(idx)]
+        sub = fill_nearest(sub)
         ratio = spacing / g.res
         if ratio > 1:
             sub = ndimage.gaussian_filter(sub, sigma=0.5 * ratio, mode="nearest")

@@ -33,6 +33,7 @@ import numpy as np
 from scipy import ndimage
 
 from .errors import UserError
+from .filters import fill_nearest, gaussian_blur, normalized_blur
 from .frames import sun_direction
 from .shading import MODELS, cast_shadows, reflectance, slopes
 
@@ -106,18 +107,13 @@ def as_brightness(img: np.ndarray) -> np.ndarray:
     return out
 
 
-def _blur(a: np.ndarray, sigma_px: float) -> np.ndarray:
-    return ndimage.gaussian_filter(a, sigma_px, mode="nearest", truncate=3.0) if sigma_px > 0 else a
-
-
 def _fill_holes(z: np.ndarray) -> np.ndarray:
     """NaN filled smoothly from the nearest valid heights (a start for the solver, tied to nothing)."""
     bad = ~np.isfinite(z)
     if not bad.any():
         return z
-    idx = ndimage.distance_transform_edt(bad, return_distances=False, return_indices=True)
-    filled = z[tuple(idx)]
-    return np.where(bad, _blur(filled, 4.0), filled).astype(np.float32)
+    filled = fill_nearest(z)
+    return np.where(bad, gaussian_blur(filled, 4.0), filled).astype(np.float32)
 
 
 def lit_masks(images, suns, z0: np.ndarray, res: float, cfg: SfsConfig) -> list[np.ndarray]:
@@ -135,8 +131,8 @@ def lit_masks(images, suns, z0: np.ndarray, res: float, cfg: SfsConfig) -> list[
         level = np.nanmedian(q) if valid.any() else 1.0
         w = (valid & (q > 0.5 * level)).astype(np.float32)
         sigma = cfg.shadow_sigma_m / res
-        local = _blur(np.nan_to_num(q) * w, sigma) / np.maximum(_blur(w, sigma), 1e-6)
-        local = np.where(_blur(w, sigma) > 1e-3, local, level)
+        local, density = normalized_blur(np.nan_to_num(q), w, sigma)
+        local = np.where(density > 1e-3, local, level)
         dark = img < local * np.sqrt(cfg.sky * s)
         lit = valid & ~dark & ~cast_shadows(z0, res, *sun)
         masks.append(ndimage.binary_erosion(lit, iterations=1, border_value=1))
@@ -266,7 +262,7 @@ def solve_tile(images, suns, dtm: np.ndarray, res: float, cfg: SfsConfig = SfsCo
         alb_full = _up(albedo, (h, w)).numpy()
         fit, albedo_px = _fit_and_albedo(zn, logs, lit, alb_full, [0.0] + exposure.tolist(), suns_v, res, cfg)
     support = (np.sum(fit, axis=0) / len(imgs))
-    confidence = _blur(support * np.where(has_dtm, 1.0, 0.5), 1.0).astype(np.float32)
+    confidence = gaussian_blur(support * np.where(has_dtm, 1.0, 0.5), 1.0).astype(np.float32)
     # no support: neither the DTM nor a lit pixel of any map (a map's no-data or saturated pixels over
     # valid DTM keep the DTM's heights, smoothly joined)
     no_support = ~has_dtm & ~any_lit

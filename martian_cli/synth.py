@@ -26,6 +26,7 @@ import numpy as np
 from scipy import fft, ndimage
 
 from .errors import UserError
+from .filters import fill_nearest, gaussian_blur
 from .frames import MARS_RADIUS_M, Grid, MarsCRS
 from .geotiff import Raster
 from .shading import cast_shadows, shade
@@ -206,15 +207,11 @@ def _smooth_noise(rng: np.random.Generator, n: int, res: float, scale_m: float, 
     return _spectral_noise(rng, n, res, beta=4.0, outer_m=scale_m, inner_m=scale_m / 4, coarse=4)
 
 
-def _gaussian(a: np.ndarray, sigma_px: float) -> np.ndarray:
-    return cv2.GaussianBlur(a.astype(np.float32, copy=False), (0, 0), sigma_px, borderType=cv2.BORDER_REPLICATE)
-
-
 def _blur_m(a: np.ndarray, res: float, sigma_m: float) -> np.ndarray:
     """Gaussian blur of a large scale: on a 4x coarser grid, then upsampled."""
     h, w = a.shape
     coarse = cv2.resize(a.astype(np.float32, copy=False), (w // 4, h // 4), interpolation=cv2.INTER_AREA)
-    return cv2.resize(_gaussian(coarse, sigma_m / (4 * res)), (w, h), interpolation=cv2.INTER_LINEAR)
+    return cv2.resize(gaussian_blur(coarse, sigma_m / (4 * res)), (w, h), interpolation=cv2.INTER_LINEAR)
 
 
 def _smoothstep(e0: float, e1: float, x: np.ndarray) -> np.ndarray:
@@ -243,7 +240,7 @@ def _relief(rng, n, res, bedrock, scale=1.0):
     hummocks = 0.05 * _spectral_noise(rng, n, res, beta=3.5, outer_m=15.0, inner_m=0.5)
     ridges = 0.6 * (1.0 - np.abs(_spectral_noise(rng, n, res, beta=3.6, outer_m=40.0))) ** 3
     fractures = _joints(rng, n, res, bedrock > 0.01) * bedrock
-    outcrop = _gaussian(bedrock, 1.0 / res)  # outcrops end in slopes, not walls
+    outcrop = gaussian_blur(bedrock, 1.0 / res)  # outcrops end in slopes, not walls
     relief = scale * base + hummocks + outcrop * (scale * ridges + 0.12)
     return relief.astype(np.float32), fractures
 
@@ -458,7 +455,7 @@ def _albedo(rng, n, res, ground, bedrock, fractures, sand, crest, halo, wall, ro
 def smooth_to_dtm(surface: np.ndarray) -> np.ndarray:
     """The noise-free product DTM of a 0.25 m true surface: Gaussian smoothing to the effective
     resolution (FWHM DTM_EFFECTIVE_RES_M), sampled at the 1 m post centres of the same bounds."""
-    smooth = _gaussian(surface, DTM_SMOOTH_SIGMA_M / TRUTH_RES_M)
+    smooth = gaussian_blur(surface, DTM_SMOOTH_SIGMA_M / TRUTH_RES_M)
     # a 1 m post's centre lies midway between truth pixels 4i+1 and 4i+2 on both axes
     return 0.25 * (smooth[1::4, 1::4] + smooth[2::4, 1::4] + smooth[1::4, 2::4] + smooth[2::4, 2::4])
 
@@ -467,7 +464,7 @@ def _product_dtm(surface, sand, rng_noise, rng_holes):
     """Smoothed truth at 1 m posts, plus correlated noise and a few holes."""
     dtm = smooth_to_dtm(surface)
     m = dtm.shape[0]
-    noise = _gaussian(rng_noise.standard_normal((m, m), dtype=np.float32), DTM_NOISE_CORR_M / DTM_POST_M)
+    noise = gaussian_blur(rng_noise.standard_normal((m, m), dtype=np.float32), DTM_NOISE_CORR_M / DTM_POST_M)
     dtm = dtm + DTM_NOISE_RMS_M * noise / noise.std()
     # holes: stereo fails on smooth, textureless sand, so most sit there
     sand_dtm = sand[2::4, 2::4]
@@ -504,11 +501,9 @@ def _stereo_failures(dtm, surface, sand, rng):
     out = dtm.copy()
     if bad.any():  # membrane interpolation from the failed area's edges, as a stereo pipeline fills
         filled = np.where(bad | np.isnan(dtm), np.nan, dtm)
-        valid = ~np.isnan(filled)
-        idx = ndimage.distance_transform_edt(~valid, return_distances=False, return_indices=True)
-        guess = filled[tuple(idx)]
+        guess = fill_nearest(filled)
         for _ in range(200):
-            guess[bad] = _gaussian(guess, 2.0)[bad]
+            guess[bad] = gaussian_blur(guess, 2.0)[bad]
         out[bad] = guess[bad]
         out[np.isnan(dtm)] = np.nan
     count = rng.poisson(BLUNDERS_PER_KM2 * (m * DTM_POST_M) ** 2 / 1e6)

@@ -31,9 +31,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from scipy import ndimage
 
 from martian_cli.fileio import read_json, write_json
+from martian_cli.filters import fill_nearest
 from martian_cli.layout import SITE_JSON
 from martian_cli.relight import NAIVE, STEPS, RelightConfig, relight
 from martian_cli.shading import cast_shadows, hillshade, shade
@@ -164,8 +164,7 @@ def run_variants(case, map_sun, target_sun, configs: dict, sift, dtm=None) -> di
 def dtm_is_render_surface(case, map_sun, target_sun) -> dict:
     """The issue's check: a map rendered from the DTM itself, relit, against a direct render from it."""
     dtm, res, albedo = case["dtm"], case["res"], case["albedo"]
-    idx = ndimage.distance_transform_edt(~np.isfinite(dtm), return_distances=False, return_indices=True)
-    z = dtm[tuple(idx)]  # holes filled with the nearest elevation
+    z = fill_nearest(dtm)  # holes filled with the nearest elevation
     source, target = render_dn(albedo, z, res, map_sun), render_dn(albedo, z, res, target_sun)
     lit = np.ones(z.shape, bool)
     for sun in (map_sun, target_sun):
