@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 from martian_cli.blender import RenderSettings
 from martian_cli.errors import UserError
 from martian_cli.frames import PinholeCamera
-from mbl.bench.accuracy import open_results, run_accuracy, units_of
+from mbl.bench.accuracy import _build_variants, open_results, run_accuracy, units_of
 from mbl.bench.experiments import get_experiment, lmst_sun
 from mbl.bench.merge import merge_results
 from mbl.bench.rows import RowWriter, read_rows
@@ -160,6 +160,14 @@ def relit(results, tmp_path_factory):
     out = tmp_path_factory.mktemp("bench-relit")
     shutil.copytree(results[0] / "renders", out / "renders")
     return out, tiny_run(out, matchers=["sift+relight"], conditions=["el40"])
+
+
+def test_variants_share_a_model_unless_relit_maps_take_other_weights():
+    sift, sift_relit, geo, geo_relit, geo_sfs = _build_variants(
+        ["sift", "sift+relight", "geoloftr", "geoloftr+relight", "geoloftr+sfs+relight"], {})
+    assert sift.matcher is sift_relit.matcher and sift_relit.relight
+    assert geo.matcher is not geo_relit.matcher and geo_relit.matcher is geo_sfs.matcher
+    assert geo_relit.matcher.identity() != geo.matcher.identity()  # the weights for relit windows
 
 
 def test_relit_variant_rows_report_and_cache(relit):

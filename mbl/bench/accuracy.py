@@ -415,14 +415,16 @@ class Variant:
 
 
 def _build_variants(names: list[str], weights: dict[str, str]) -> list[Variant]:
-    from mbl.matchers import make_matcher
+    from mbl.matchers import RELIT_TRAINED, make_matcher
 
     built, variants = {}, []
     for name in names:
         base, relight = split_variant(name)
-        if (base, relight) not in built:  # NAME+relight and NAME+sfs+relight share one model
-            built[base, relight] = make_matcher(base, weights.get(base), relit=relight)
-        variants.append(Variant(name, built[base, relight], relight))
+        # NAME, NAME+relight and NAME+sfs+relight share one model, unless relit maps take other weights
+        key = (base, relight and base in RELIT_TRAINED and base not in weights)
+        if key not in built:
+            built[key] = make_matcher(base, weights.get(base), relit=relight)
+        variants.append(Variant(name, built[key], relight))
     return variants
 
 

@@ -37,6 +37,8 @@ _BUILDERS = {
     "aliked-lg": _keypoint_lightglue,
 }
 MATCHERS = tuple(_BUILDERS)
+# The matchers whose shipped weights differ for relit map windows (make_matcher's `relit`).
+RELIT_TRAINED = ("geoloftr", "loftr")
 
 
 def shipped_weights() -> list[Path]:
@@ -76,5 +78,5 @@ def make_matcher(name: str, weights: str | None = None, device=None, relit: bool
     return _BUILDERS[name](name, weights, device, relit)
 
 
-__all__ = ["MATCHERS", "MOVED_SUN_MATCHER", "Matcher", "Matches", "default_matcher", "make_matcher",
+__all__ = ["MATCHERS", "MOVED_SUN_MATCHER", "RELIT_TRAINED", "Matcher", "Matches", "default_matcher", "make_matcher",
            "shipped_weights"]
