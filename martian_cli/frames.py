@@ -187,6 +187,12 @@ def rotation_from_ypr(yaw_deg: float, pitch_deg: float = 0.0, roll_deg: float = 
     return Rz @ nadir @ Rx @ Rc
 
 
+def gravity_in_camera(pitch_deg: float, roll_deg: float) -> np.ndarray:
+    """World down (0, 0, -1) in the camera frame of `rotation_from_ypr(any yaw, pitch, roll)`: what an IMU's
+    attitude gives a camera on a vehicle (the yaw does not enter). (0, 0, 1), the optical axis, at nadir."""
+    return rotation_from_ypr(0.0, pitch_deg, roll_deg).T @ np.array([0.0, 0.0, -1.0])
+
+
 @dataclass(frozen=True)
 class PinholeCamera:
     """Pinhole intrinsics in pixels; pixel (0, 0) is the centre of the top-left pixel."""

@@ -134,12 +134,17 @@ def hull_share(uv: np.ndarray, width: int, height: int) -> float:
 
 
 def runner_up_inliers(pts_world: np.ndarray, uv: np.ndarray, inliers: np.ndarray, camera: PinholeCamera,
-                      reproj_px: float, iterations: int = 300) -> int:
-    """Inliers of the best pose among the matches the first pose did not explain (0 when too few)."""
+                      reproj_px: float, iterations: int = 300, gravity_cam: np.ndarray | None = None) -> int:
+    """Inliers of the best pose among the matches the first pose did not explain (0 when too few), by
+    the same solver: with the gravity direction when the first pose had it."""
     rest = ~inliers
     if rest.sum() < 6:
         return 0
     obj = pts_world[rest] - pts_world[rest].mean(axis=0)
+    if gravity_cam is not None:
+        from .gravity_pnp import best_gravity_pose
+
+        return best_gravity_pose(obj, uv[rest].astype(np.float64), camera.K, gravity_cam, iterations, reproj_px)[0]
     try:
         found, _, _, idx = cv2.solvePnPRansac(obj, uv[rest].astype(np.float64), camera.K, None,
                                               iterationsCount=iterations, reprojectionError=reproj_px,
@@ -185,8 +190,9 @@ def position_covariance(R_world_from_cam: np.ndarray, center_world: np.ndarray, 
 
 
 def pose_evidence(pnp, pts_world: np.ndarray, uv: np.ndarray, owner: np.ndarray, camera: PinholeCamera,
-                  reproj_px: float, ground_z: float | None) -> dict:
-    """The evidence of the module docstring for a solved pose (`pnp.ok` or a refused one with a pose)."""
+                  reproj_px: float, ground_z: float | None, gravity_cam: np.ndarray | None = None) -> dict:
+    """The evidence of the module docstring for a solved pose (`pnp.ok` or a refused one with a pose);
+    `gravity_cam`: the IMU's gravity direction the pose was solved with, if any."""
     inl = np.asarray(pnp.inliers, bool)
     per_window = np.bincount(owner[inl], minlength=int(owner.max()) + 1) if inl.any() else np.zeros(1, int)
     R = np.asarray(pnp.R_world_from_cam, float)
@@ -197,7 +203,7 @@ def pose_evidence(pnp, pts_world: np.ndarray, uv: np.ndarray, owner: np.ndarray,
         "hull_share": round(hull_share(uv[inl], camera.width, camera.height), 4),
         "reprojection_rms_px": round(float(pnp.rms_px), 4),
         "windows_with_inliers": int(np.count_nonzero(per_window >= 3)),
-        "runner_up_inliers": runner_up_inliers(pts_world, uv, inl, camera, reproj_px),
+        "runner_up_inliers": runner_up_inliers(pts_world, uv, inl, camera, reproj_px, gravity_cam=gravity_cam),
         "tilt_deg": round(tilt, 3),
         "altitude_above_ground_m": None if ground_z is None else round(float(pnp.center_world[2] - ground_z), 3),
     }

@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 from martian_cli.blender import RenderSettings
 from martian_cli.errors import UserError
 from martian_cli.frames import PinholeCamera
-from mbl.bench.accuracy import _build_variants, open_results, run_accuracy, units_of
+from mbl.bench.accuracy import _build_variants, imu_tilt, open_results, run_accuracy, split_variant, units_of
 from mbl.bench.experiments import get_experiment, lmst_sun
 from mbl.bench.merge import merge_results
 from mbl.bench.rows import RowWriter, read_rows
@@ -190,6 +190,26 @@ def test_relit_variant_rows_report_and_cache(relit):
     base = {k: v for k, v in config.items() if k != "matchers"}
     with pytest.raises(UserError, match="sift\\+relight results made with other weights"):
         open_results(folder, base, {"sift+relight": "sift:other"})
+
+
+def test_tilt_variant_runs_beside_its_twin_with_an_imu_attitude(results, tmp_path):
+    """sift and sift+tilt on the same queries: the +tilt rows were solved with the attitude (truth plus
+    the protocol's noise, the same on a rerun), the plain ones without."""
+    out = tmp_path / "tilt"
+    shutil.copytree(results[0] / "renders", out / "renders")
+    res = tiny_run(out, matchers=["sift", "sift+tilt"], conditions=["el40"])
+    assert res["rows"] == 4 and res["rendered"] == 0
+    rows = read_csv(out / "sun-el" / "errors.csv")
+    assert sorted(r["matcher"] for r in rows) == ["sift", "sift", "sift+tilt", "sift+tilt"]
+    assert all(r["status"] == "ok" and float(r["error_m"]) < 1.0 for r in rows)
+    config = json.loads((out / "sun-el" / "config.json").read_text())
+    assert config["protocol"]["tilt_noise_deg"] == 0.2 and config["matchers"]["sift+tilt"].endswith("+tilt")
+    assert split_variant("disk-lg+sfs+relight+tilt") == ("disk-lg", True)
+    with pytest.raises(UserError, match="optionally \\+tilt"):
+        split_variant("sift+tilt+relight")
+    exp = get_experiment("sun-el")
+    c = exp.conditions[0]
+    assert imu_tilt({"pitch_deg": 1.0}, c, 3, 0.2) == imu_tilt({"pitch_deg": 1.0}, c, 3, 0.2) != imu_tilt({}, c, 4, 0.2)
 
 
 def test_relit_variant_resumes(relit):

@@ -11,6 +11,7 @@ from martian_cli.frames import (
     PinholeCamera,
     blender_matrix_from_opencv,
     camera_from_dict,
+    gravity_in_camera,
     opencv_pose_from_blender,
     paper_to_compass_az,
     rotation_from_ypr,
@@ -38,6 +39,15 @@ def test_nadir_camera_is_north_up_east_right():
     assert np.allclose(R[:, 0], [1, 0, 0]) and np.allclose(R[:, 1], [0, -1, 0]) and np.allclose(R[:, 2], [0, 0, -1])
     R90 = rotation_from_ypr(90.0)
     assert np.allclose(-R90[:, 1], [1, 0, 0])  # image top points east at heading 90
+
+
+def test_gravity_in_camera_follows_pitch_and_roll_not_yaw():
+    assert np.allclose(gravity_in_camera(0.0, 0.0), [0, 0, 1])  # nadir: down is the optical axis
+    for yaw in (0.0, 77.0):
+        R = rotation_from_ypr(yaw, 8.0, -3.0)
+        assert np.allclose(R @ gravity_in_camera(8.0, -3.0), [0, 0, -1])
+    # pitched towards the image top, down appears below the image centre's ray: +y in the camera frame
+    assert gravity_in_camera(10.0, 0.0)[1] > 0
 
 
 def test_blender_pose_conversion_round_trips():

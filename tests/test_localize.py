@@ -90,6 +90,21 @@ def test_sift_localizes_a_synthetic_query(scene):
     assert set(r["runtime_s"]) >= {"load", "query", "map_windows", "match", "pnp", "total"}
 
 
+def test_a_tilt_prior_gives_pnp_the_gravity_direction(scene, tmp_path):
+    """The scene's camera is pitched 4 and rolled -3 deg: with that attitude from the IMU, the pose agrees
+    with it, the result records it and the acceptance uses the +tilt thresholds."""
+    out = tmp_path / "pose.json"
+    res = runner.invoke(app, ["localize", str(scene.query), "--map", str(scene.map), "--dtm", str(scene.dtm),
+                              "--matcher", "sift", "--tilt-prior", "4,-3", "--tilt-sigma", "0.2", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    r = json.loads(out.read_text())
+    assert_localized(r, scene)
+    assert r["tilt_prior_deg"] == [4.0, -3.0] and r["config"]["tilt_prior_sigma_deg"] == 0.2
+    assert abs(r["evidence"]["tilt_deg"] - float(np.degrees(np.arccos(-scene.R[2, 2])))) < 0.3
+    plain = localize(scene.query, scene.map, dtm=scene.dtm, matcher="sift")
+    assert plain["tilt_prior_deg"] is None
+
+
 @pytest.mark.parametrize("yaw", [20.0, -135.0, 90.0])
 def test_yaw_prior_turns_the_query_north_up(yaw):
     """Seen by a nadir camera of heading `yaw`, north points straight up in the prepared query."""
@@ -293,12 +308,16 @@ def _bad_inputs(scene, tmp):
         "prior syntax": ([q, "--map", m, "--dtm", d, "--prior", "1,2,3,4"], "expected 2 or 3"),
         "no elevation": ([q, "--map", m], "pass --dtm"),
         "unknown matcher": ([q, "--map", m, "--dtm", d, "--matcher", "orb"], "unknown matcher"),
+        "tilt prior nan": ([q, "--map", m, "--dtm", d, "--tilt-prior", "nan,0"], "--tilt-prior nan,0: expected PITCH,ROLL"),
+        "tilt prior up": ([q, "--map", m, "--dtm", d, "--tilt-prior", "95,0"], "within (-90, 90)"),
+        "tilt prior count": ([q, "--map", m, "--dtm", d, "--tilt-prior", "1"], "expected 2 comma-separated"),
+        "tilt sigma": ([q, "--map", m, "--dtm", d, "--tilt-prior", "0,0", "--tilt-sigma", "0"], "positive number"),
     }
 
 
 BAD = ["missing query", "unreadable query", "missing map", "no georeferencing", "no camera", "no intrinsics",
        "camera size", "dtm crs", "dtm coverage", "small query", "prior outside", "prior syntax", "no elevation",
-       "unknown matcher"]
+       "unknown matcher", "tilt prior nan", "tilt prior up", "tilt prior count", "tilt sigma"]
 
 
 @pytest.mark.parametrize("case", BAD)

@@ -24,6 +24,7 @@ import hashlib
 import json
 import math
 import os
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -296,17 +297,20 @@ def default_matchers(weights: dict[str, str]) -> list[str]:
 
 
 SFS_RELIGHT_SUFFIX = "+sfs" + RELIGHT_SUFFIX  # relit from the DTM refined by shape from shading
+# last of all: PnP given the camera's attitude as an IMU measures it (the true pitch and roll plus
+# Gaussian noise of the protocol's tilt_noise_deg per axis; mbl.gravity_pnp)
+TILT_SUFFIX = "+tilt"
 
 
 def split_variant(name: str) -> tuple[str, bool]:
-    """A benchmark matcher name -> (registry name, relight): sift -> (sift, False), sift+relight and
-    sift+sfs+relight -> (sift, True)."""
-    base, plus, suffix = name.partition("+")
+    """A benchmark matcher name -> (registry name, relight): sift -> (sift, False), sift+relight,
+    sift+sfs+relight and sift+relight+tilt -> (sift, True)."""
+    base, plus, suffix = name.removesuffix(TILT_SUFFIX).partition("+")
     if not plus:
-        return name, False
+        return base, False
     if plus + suffix not in (RELIGHT_SUFFIX, SFS_RELIGHT_SUFFIX):
-        raise UserError(f"unknown matcher variant {name!r}: the suffixes are {RELIGHT_SUFFIX} and {SFS_RELIGHT_SUFFIX} "
-                        f"(e.g. sift{RELIGHT_SUFFIX})")
+        raise UserError(f"unknown matcher variant {name!r}: the suffixes are {RELIGHT_SUFFIX} and {SFS_RELIGHT_SUFFIX}, "
+                        f"then optionally {TILT_SUFFIX} (e.g. sift{RELIGHT_SUFFIX}{TILT_SUFFIX})")
     return base, True
 
 
@@ -381,7 +385,8 @@ def run_accuracy(experiment: str, out: str | os.PathLike = "results", *, matcher
         import torch
 
         torch.set_num_threads(int(threads))
-    lcfg = LocalizeConfig(search_size_m=proto.search_size_m)
+    # a +tilt variant's attitude is the truth plus the protocol's noise, and PnP is told that accuracy
+    lcfg = LocalizeConfig(search_size_m=proto.search_size_m, tilt_prior_sigma_deg=proto.tilt_noise_deg)
     folder = Path(out) / exp.name
     built = _build_variants(names, weights)  # bad weights fail before anything is written
     config, idents = experiment_config(exp, proto, renders, lcfg), {v.name: v.identity() for v in built}
@@ -408,10 +413,21 @@ class Variant:
     @property
     def sfs(self) -> bool:
         """Relit from the DTM refined from the map by shape from shading, not from the product DTM."""
-        return self.name.endswith(SFS_RELIGHT_SUFFIX)
+        return self.matches_as.endswith(SFS_RELIGHT_SUFFIX)
+
+    @property
+    def tilt(self) -> bool:
+        """PnP is given the camera's attitude (an IMU's: the truth plus the protocol's noise)."""
+        return self.name.endswith(TILT_SUFFIX)
+
+    @property
+    def matches_as(self) -> str:
+        """The variant whose matches this one's are (NAME+tilt differs from NAME in PnP only)."""
+        return self.name.removesuffix(TILT_SUFFIX)
 
     def identity(self) -> str:
-        return self.matcher.identity() + (SFS_RELIGHT_SUFFIX if self.sfs else RELIGHT_SUFFIX if self.relight else "")
+        relit = SFS_RELIGHT_SUFFIX if self.sfs else RELIGHT_SUFFIX if self.relight else ""
+        return self.matcher.identity() + relit + (TILT_SUFFIX if self.tilt else "")
 
 
 def _build_variants(names: list[str], weights: dict[str, str]) -> list[Variant]:
@@ -444,6 +460,15 @@ class RelitStore(FeatureCache):
         self.relit.put_relit(key, image, grid)
 
 
+def imu_tilt(query_meta: dict, cond: Condition, i: int, noise_deg: float) -> tuple[float, float]:
+    """The query camera's (pitch, roll) as an IMU would give them: the truth plus Gaussian noise of
+    `noise_deg` per axis, drawn from a stream fixed by the condition and the query (reruns agree)."""
+    rng = np.random.default_rng([zlib.crc32(cond.key.encode()), i])
+    pitch, roll = (float(query_meta.get(k, 0.0)) for k in ("pitch_deg", "roll_deg"))
+    dp, dr = rng.normal(0.0, noise_deg, 2)
+    return pitch + float(dp), roll + float(dr)
+
+
 def _localize_units(exp: Experiment, units, variants: list[Variant], renders: BenchRenders, lcfg, done: set,
                     writer: RowWriter, show_progress: bool) -> int:
     """Localize each unit with each variant (variant, then map, then query: window features stay hot)."""
@@ -451,13 +476,16 @@ def _localize_units(exp: Experiment, units, variants: list[Variant], renders: Be
     from mbl.localize import localize
 
     relit = FeatureCache(renders.folder / "cache", RELIT_MEMORY_BYTES)
-    todo = [(v, c, i) for v in variants for c, i in units if (c.key, i, v.name) not in done]
+    groups = {}  # NAME and NAME+tilt side by side, so they share one map's window features
+    for v in variants:
+        groups.setdefault(v.matches_as, []).append(v)
+    todo = [(v, c, i) for group in groups.values() for c, i in units for v in group if (c.key, i, v.name) not in done]
     with progress_bar(show_progress) as bar:
         task = bar.add_task(f"{exp.name}: localizing", total=len(todo) or 1)
         cache, cache_for = None, None
         for v, c, i in todo:
             # one map's windows at a time; a relit map is another map per query sun
-            key = (v.name, c.map_sun.key, c.query_sun.key if v.relight else None)
+            key = (v.matches_as, c.map_sun.key, c.query_sun.key if v.relight else None)
             if cache_for != key:
                 cache = RelitStore(relit, FEATURE_MEMORY_BYTES) if v.relight else FeatureCache(None, FEATURE_MEMORY_BYTES)
                 cache_for = key
@@ -468,9 +496,10 @@ def _localize_units(exp: Experiment, units, variants: list[Variant], renders: Be
                 suns = dict(relight=True, map_sun=(c.map_sun.elevation_deg, c.map_sun.azimuth_deg),
                             query_sun=(c.query_sun.elevation_deg, c.query_sun.azimuth_deg))
             dtm = renders.refined_dtm(c.map_sun) if v.sfs else None  # else the map's product depth
+            tilt = imu_tilt(meta, c, i, lcfg.tilt_prior_sigma_deg) if v.tilt else None
             result = localize(qpath, renders.map_path(c.map_sun), dtm=dtm, prior=tuple(meta["center_world"][:2]),
                               yaw_prior_deg=meta.get("yaw_deg"), matcher=v.matcher, cache=cache, config=lcfg,
-                              **suns)
+                              tilt_prior_deg=tilt, **suns)
             writer.add(make_row(exp.name, c, i, meta, renders.map_name(c.map_sun), result, v.name))
             bar.update(task, advance=1, description=f"{exp.name}: {v.name} {c.key} q{i}")
     return len(todo)

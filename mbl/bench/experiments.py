@@ -13,6 +13,7 @@ under each query sun, so conditions differ only by illumination.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -180,6 +181,8 @@ class Protocol:
     map_res_m: float = 0.25  # the HiRISE ortho's resolution
     search_size_m: float = 1000.0  # the paper's 1 km^2 search area around the true position
     pose_margin_m: float = 0.0  # query centres at least this far inside the site (a whole search area)
+    # NAME+tilt variants: the error (1 sigma per axis, degrees) of the attitude an IMU gives PnP
+    tilt_noise_deg: float = 0.2
     render: RenderSettings = RenderSettings()
 
     def check(self) -> None:
@@ -190,6 +193,8 @@ class Protocol:
                             "training and the default site; use 100 or more")
         if not 0 <= self.pose_margin_m < 0.5 * self.site_size_m:
             raise UserError(f"pose margin {self.pose_margin_m} m: need 0 <= margin < half the site ({self.site_size_m} m)")
+        if not (math.isfinite(self.tilt_noise_deg) and self.tilt_noise_deg > 0):
+            raise UserError(f"tilt noise {self.tilt_noise_deg} deg: must be a positive number of degrees")
         lo, hi = self.altitude_m
         if not 0 < lo <= hi:
             raise UserError(f"altitude range {lo}-{hi} m: need 0 < low <= high")

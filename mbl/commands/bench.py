@@ -51,7 +51,9 @@ def register(app: typer.Typer) -> None:
         matchers: Optional[str] = typer.Option(None, "--matchers", help=f"Comma-separated, from {', '.join(MATCHERS)}, "
                                                "each also as NAME+relight (the map relit to the query's sun first, "
                                                "e.g. sift+relight) or NAME+sfs+relight (relit from the DTM refined "
-                                               "from the map by `mars-mbl sfs`); default: every plain one that can run here "
+                                               "from the map by `mars-mbl sfs`), and any of these with +tilt last (PnP "
+                                               "given the camera's attitude, truth plus 0.2 deg of IMU noise: "
+                                               "`localize --tilt-prior`); default: every plain one that can run here "
                                                "(loftr/geoloftr need weights)."),
         weights: List[str] = typer.Option([], "--weights", help="MATCHER=CHECKPOINT for loftr/geoloftr (repeat the "
                                           "option for both; it serves NAME+relight too); default: the shipped "

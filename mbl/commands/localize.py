@@ -41,6 +41,13 @@ def register(app: typer.Typer) -> None:
         yaw_prior: Optional[float] = typer.Option(None, "--yaw-prior", help="Query heading prior, degrees clockwise "
                                                   "from north of the image top: the query is turned north-up "
                                                   "before matching."),
+        tilt_prior: Optional[str] = typer.Option(None, "--tilt-prior", help="Camera attitude PITCH,ROLL in degrees "
+                                                 "from the vehicle's IMU (pitch: optical axis tilted from nadir "
+                                                 "towards the image top; roll about the axis; 0,0 is nadir, as a "
+                                                 "query JSON's pitch_deg/roll_deg): PnP then knows the gravity "
+                                                 "direction, which finds poses among far more wrong matches."),
+        tilt_sigma: Optional[float] = typer.Option(None, "--tilt-sigma", help="Accuracy (1 sigma) of --tilt-prior "
+                                                   "in degrees (default 0.5, or --config's)."),
         accept: Optional[str] = typer.Option(None, "--accept", help="How sure a pose must be to be marked ok: "
                                              "strict, default or permissive (at most 0.1% / 1% / 5% of ok poses "
                                              "more than 5 m off on the benchmark; docs/results.md); default: "
@@ -81,7 +88,7 @@ def register(app: typer.Typer) -> None:
         from mbl.localize import LocalizeConfig, load_config, localize
 
         cfg = LocalizeConfig() if config is None else load_config(config)
-        flags = {"search_size_m": search_size, "accept": accept}
+        flags = {"search_size_m": search_size, "accept": accept, "tilt_prior_sigma_deg": tilt_sigma}
         cfg = replace(cfg, **{k: v for k, v in flags.items() if v is not None})
         when = {k: v for k, v in (("utc", utc), ("date", date), ("lmst", lmst)) if v is not None}
         sun = parse_sun(query_sun, "--query-sun", az_convention)
@@ -91,6 +98,7 @@ def register(app: typer.Typer) -> None:
         result = localize(
             query, map_path, dtm=dtm, camera=camera, prior=parse_floats(prior, (2, 3), "--prior"),
             prior_sigma=parse_floats(prior_sigma, 2, "--prior-sigma"), yaw_prior_deg=yaw_prior,
+            tilt_prior_deg=parse_floats(tilt_prior, 2, "--tilt-prior"),
             matcher=matcher, weights=weights, cache=cache, config=cfg,
             out=out_path, viz=viz, progress=True, relight=relight, map_sun=parse_sun(map_sun, "--map-sun", az_convention),
             query_sun=sun if sun is not None else when or None)

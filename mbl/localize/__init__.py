@@ -28,6 +28,7 @@ from dataclasses import asdict
 
 from martian_cli.errors import UserError
 from martian_cli.fileio import write_json
+from martian_cli.frames import gravity_in_camera
 
 from ..acceptance import ACCEPT_LEVELS
 from ..cache import FeatureCache
@@ -54,7 +55,8 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
              weights: str | os.PathLike | None = None, cache: str | os.PathLike | FeatureCache | None = None,
              config: LocalizeConfig | None = None, out: str | os.PathLike | None = None,
              viz: str | os.PathLike | None = None, progress: bool = False, relight: bool = False,
-             map_sun: tuple[float, float] | None = None, query_sun=None) -> dict:
+             map_sun: tuple[float, float] | None = None, query_sun=None,
+             tilt_prior_deg: tuple[float, float] | None = None) -> dict:
     """Localize one query image against a georeferenced map; returns the pose result (see module doc).
 
     query: image path or array (then `camera` is required); map_path: grayscale GeoTIFF; dtm: elevation
@@ -65,7 +67,9 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
     loftr/geoloftr; cache: folder or FeatureCache for map-window features (and relit areas); out: write
     the result JSON; viz: write a picture of the inlier matches; relight: re-shade the search area to the
     query's sun first (`config.relight_config`); map_sun: (EL, AZ) degrees, default from the map's
-    metadata; query_sun: see `inputs.resolve_query_sun`.
+    metadata; query_sun: see `inputs.resolve_query_sun`; tilt_prior_deg: (pitch, roll) of the camera in
+    degrees as `martian_cli.frames.rotation_from_ypr` defines them, from the vehicle's IMU, good to
+    `config.tilt_prior_sigma_deg`: PnP then knows the gravity direction (`mbl.gravity_pnp`).
     """
     cfg = config or LocalizeConfig()
     if cfg.accept not in ACCEPT_LEVELS:
@@ -74,7 +78,7 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
     times: dict[str, float] = {}
 
     # -- inputs, the search area and its windows, the suns: all checked before any work
-    inputs = read_inputs(query, map_path, camera, dtm, prior, yaw_prior_deg, out, viz, cfg)
+    inputs = read_inputs(query, map_path, camera, dtm, prior, yaw_prior_deg, out, viz, cfg, tilt_prior_deg)
     cam, grid = inputs.camera, inputs.grid
     area = search_area(grid, None if prior is None else prior[:2], cfg.search_size_m, prior_sigma)
     windows = layout_windows(grid, area, window_shape(cam.width, cam.height, cfg.window_width_px), cfg.window_overlap)
@@ -95,6 +99,7 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
         "prior": None if prior is None else [float(v) for v in prior],
         "prior_sigma": None if prior_sigma is None else [float(v) for v in prior_sigma],
         "yaw_prior_deg": None if yaw_prior_deg is None else float(yaw_prior_deg),
+        "tilt_prior_deg": None if tilt_prior_deg is None else [float(v) for v in tilt_prior_deg],
         "matcher": m.name,
         "weights": m.weights,
         "crs": grid.crs.to_dict(),
@@ -129,13 +134,15 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
     if not any(len(f.matches) for f in found):
         return _finish(record, times, t_start, out, no_match_reason(counts), num_matches=0, num_inliers=0,
                        windows=counts)
-    sol = solve_pose(found, cam, cfg)
+    sol = solve_pose(found, cam, cfg, None if tilt_prior_deg is None else gravity_in_camera(*tilt_prior_deg))
     times["pnp"] = time.perf_counter() - t
     fields = pose_fields(sol, counts, cam, cfg, grid, elevation)
     if viz is not None and fields["windows_used"]:
         draw_matches(viz, inputs.image, cam, sol, grid, elevation)
     prior_box = None if prior is None else area.grid(grid).bounds
-    reason, pose = verdict(sol, fields.get("evidence"), m.name + ("+relight" if relight else ""), cfg, prior_box, grid)
+    # the acceptance thresholds are calibrated per bench variant name (NAME[+relight][+tilt])
+    label = m.name + ("+relight" if relight else "") + ("+tilt" if tilt_prior_deg is not None else "")
+    reason, pose = verdict(sol, fields.get("evidence"), label, cfg, prior_box, grid)
     return _finish(record, times, t_start, out, reason, **pose, **fields)
 
 

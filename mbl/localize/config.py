@@ -44,6 +44,7 @@ class LocalizeConfig:
     ransac_iterations: int = 1000
     ransac_reproj_px: float = 1.5  # in query pixels
     ransac_confidence: float = 0.999
+    tilt_prior_sigma_deg: float = 0.5  # the attitude's accuracy (1 sigma) when a tilt prior is given (IMU)
     min_inliers: int = 8  # RANSAC-PnP's floor; whether a pose is ok is `accept`'s decision
     accept: str = "default"  # acceptance level (mbl.acceptance): strict | default | permissive, calibrated
     # so that at most 0.1% / 1% / 5% of the poses marked ok are more than 5 m off (docs/results.md)

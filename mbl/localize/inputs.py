@@ -35,9 +35,9 @@ class Inputs:
 
 
 def read_inputs(query, map_path: str | os.PathLike, camera, dtm, prior, yaw_prior_deg: float | None,
-                out, viz, cfg: LocalizeConfig) -> Inputs:
+                out, viz, cfg: LocalizeConfig, tilt_prior_deg: tuple[float, float] | None = None) -> Inputs:
     """The query (path or array), its camera (see `load_camera`) and the map grid, checked against each
-    other and against the outputs (`check_outputs_of`), the prior and the yaw prior."""
+    other and against the outputs (`check_outputs_of`), the prior, the yaw prior and the tilt prior."""
     query_path = None if isinstance(query, np.ndarray) else Path(query)
     image = to_uint8(query, image_bits(query)) if query_path is None else read_query(query_path)
     cam = load_camera(camera, query_path)
@@ -49,12 +49,24 @@ def read_inputs(query, map_path: str | os.PathLike, camera, dtm, prior, yaw_prio
                         f"{cfg.min_query_px} px on each side")
     if yaw_prior_deg is not None and not math.isfinite(yaw_prior_deg):
         raise UserError(f"--yaw-prior {yaw_prior_deg}: must be a finite heading in degrees (clockwise from north)")
+    check_tilt_prior(tilt_prior_deg, cfg.tilt_prior_sigma_deg)
     map_path = Path(map_path)
     check_outputs_of(out, viz, query_path, map_path, dtm, camera)
     grid = read_grid(map_path)
     if prior is not None and len(prior) not in (2, 3):
         raise UserError(f"prior {prior}: expected X,Y or X,Y,Z in map-CRS metres")
     return Inputs(image, cam, query_path, map_path, grid)
+
+
+def check_tilt_prior(tilt_prior_deg, sigma_deg: float) -> None:
+    """A camera attitude (pitch, roll) from an IMU: finite, looking down, with a positive accuracy."""
+    if tilt_prior_deg is None:
+        return
+    if len(tilt_prior_deg) != 2 or not all(math.isfinite(v) and abs(v) < 90 for v in tilt_prior_deg):
+        raise UserError(f"--tilt-prior {','.join(f'{v:g}' for v in tilt_prior_deg)}: expected PITCH,ROLL in degrees, "
+                        "each finite and within (-90, 90) (0,0 is a nadir camera)")
+    if not (math.isfinite(sigma_deg) and sigma_deg > 0):
+        raise UserError(f"tilt prior sigma {sigma_deg:g} deg: must be a positive number of degrees")
 
 
 def read_query(path: str | os.PathLike) -> np.ndarray:

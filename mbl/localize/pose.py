@@ -12,6 +12,7 @@ from martian_cli.frames import Grid, PinholeCamera
 
 from ..acceptance import judge, pose_evidence, position_covariance
 from ..geometry import Elevation, PnPResult, solve_pnp
+from ..gravity_pnp import solve_pnp_gravity
 from .config import LocalizeConfig
 from .windows import WindowMatches
 
@@ -28,6 +29,7 @@ class PoseSolution:
     uv: np.ndarray  # the kept matches' original query pixels (N, 2)
     pnp: PnPResult
     inliers: np.ndarray  # over the kept matches
+    gravity_cam: np.ndarray | None = None  # the IMU's gravity direction PnP was given, if any
 
     @property
     def owner(self) -> np.ndarray:
@@ -44,17 +46,23 @@ def select_confident(conf: np.ndarray, start: float, step: float, min_count: int
     return conf >= t, round(t, 6)
 
 
-def solve_pose(found: list[WindowMatches], cam: PinholeCamera, cfg: LocalizeConfig) -> PoseSolution:
-    """One global confidence threshold over all windows' matches, then RANSAC-PnP on those above it."""
+def solve_pose(found: list[WindowMatches], cam: PinholeCamera, cfg: LocalizeConfig,
+               gravity_cam: np.ndarray | None = None) -> PoseSolution:
+    """One global confidence threshold over all windows' matches, then RANSAC-PnP on those above it (with
+    the camera's gravity direction when the IMU gives it: `mbl.gravity_pnp`)."""
     conf = np.concatenate([f.matches.conf for f in found])
     keep, threshold = select_confident(conf, cfg.conf_threshold, cfg.conf_step, cfg.min_matches)
     pts = np.concatenate([f.pts_world for f in found])[keep]
     uv = np.concatenate([f.uv_query for f in found])[keep]
     owner_all = np.concatenate([np.full(len(f.matches), i) for i, f in enumerate(found)])
-    pnp = solve_pnp(pts, uv, cam, cfg.ransac_iterations, cfg.ransac_reproj_px, cfg.ransac_confidence,
-                    cfg.min_inliers)
+    if gravity_cam is None:
+        pnp = solve_pnp(pts, uv, cam, cfg.ransac_iterations, cfg.ransac_reproj_px, cfg.ransac_confidence,
+                        cfg.min_inliers)
+    else:
+        pnp = solve_pnp_gravity(pts, uv, cam, gravity_cam, cfg.tilt_prior_sigma_deg, cfg.ransac_iterations,
+                                cfg.ransac_reproj_px, cfg.min_inliers)
     inliers = pnp.inliers if pnp.inliers is not None else np.zeros(len(uv), bool)
-    return PoseSolution(found, keep, owner_all, threshold, pts, uv, pnp, inliers)
+    return PoseSolution(found, keep, owner_all, threshold, pts, uv, pnp, inliers, gravity_cam)
 
 
 def pose_fields(sol: PoseSolution, counts: dict, cam: PinholeCamera, cfg: LocalizeConfig, grid: Grid,
@@ -74,7 +82,7 @@ def pose_fields(sol: PoseSolution, counts: dict, cam: PinholeCamera, cfg: Locali
     pnp = sol.pnp
     if pnp.R_world_from_cam is not None:
         fields["evidence"] = pose_evidence(pnp, sol.pts, sol.uv, owner, cam, cfg.ransac_reproj_px,
-                                           ground_z(grid, elevation, pnp.center_world))
+                                           ground_z(grid, elevation, pnp.center_world), sol.gravity_cam)
         cov = position_covariance(pnp.R_world_from_cam, pnp.center_world, sol.pts[sol.inliers], sol.uv[sol.inliers],
                                   cam)
         fields["position_covariance_m2"] = None if cov is None else [[float(f"{v:.6g}") for v in r] for r in cov]
