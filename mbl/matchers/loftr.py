@@ -8,6 +8,7 @@ feature cache stores; only the joint stage (coarse transformer, matching, fine s
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 from pathlib import Path
@@ -29,18 +30,25 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+@functools.cache
+def _model_and_input(path: Path, mtime_ns: int) -> tuple[str, str]:
+    """(model kind, map input) of a checkpoint, read once per file version (a read is a full torch.load)."""
+    from geoloftr.checkpoints import checkpoint_map_input, read_checkpoint
+
+    ckpt = read_checkpoint(path)
+    return ckpt["model"], checkpoint_map_input(ckpt)
+
+
 def shipped_checkpoint(kind: str, relit: bool = False) -> Path | None:
     """The shipped checkpoint (geoloftr/weights/*.pt) holding a `kind` model, if any: with `relit`, the one
     trained on relit map windows when one ships (what `--relight` feeds it), else the plain one."""
-    from geoloftr.checkpoints import checkpoint_map_input, read_checkpoint
-
     from . import shipped_weights
 
     found = {}
     for path in shipped_weights():
-        ckpt = read_checkpoint(path)
-        if ckpt["model"] == kind:
-            found.setdefault(checkpoint_map_input(ckpt), path)
+        model, map_input = _model_and_input(path, path.stat().st_mtime_ns)
+        if model == kind:
+            found.setdefault(map_input, path)
     return found.get("relit" if relit else "plain") or found.get("plain")
 
 
