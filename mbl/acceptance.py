@@ -5,7 +5,8 @@ pose, what a user needs to judge it:
 - `evidence`: inlier count and ratio, the share of the query image the inliers span (convex hull), the
   reprojection RMS, how many map windows contribute inliers, the runner-up (inliers of a second
   RANSAC on the matches the pose did not explain: a repetitive or badly lit map offers two poses), the
-  camera's height above the ground under it and its tilt from nadir.
+  camera's height above the ground under it, its tilt from nadir, and whether PnP was given the
+  attitude (`--tilt-prior`: a pose that must agree with gravity is rarely a chance one).
 - `position_covariance_m2`: the 3x3 covariance of the camera centre from the Gauss-Newton normal
   equations of the reprojection error at the inliers (6 pose parameters), scaled by the residual
   variance: what the pixels alone say, a lower bound when the matches are biased.
@@ -57,11 +58,13 @@ def confidence_features(ev: dict) -> np.ndarray:
         math.log(float(ev.get("reprojection_rms_px") or 0.0) + 0.05),
         math.log((n + 1.0) / (float(ev.get("runner_up_inliers") or 0) + 1.0)),
         math.log(float(ev.get("windows_with_inliers") or 0) + 1.0),
+        1.0 if ev.get("attitude_prior") else 0.0,
     ])
 
 
 FEATURES = ("log inliers", "inlier ratio", "hull share", "log(reprojection RMS px + 0.05)",
-            "log((inliers + 1) / (runner-up inliers + 1))", "log(windows with inliers + 1)")
+            "log((inliers + 1) / (runner-up inliers + 1))", "log(windows with inliers + 1)",
+            "attitude prior given (PnP knew gravity)")
 
 
 @cache
@@ -206,6 +209,7 @@ def pose_evidence(pnp, pts_world: np.ndarray, uv: np.ndarray, owner: np.ndarray,
         "runner_up_inliers": runner_up_inliers(pts_world, uv, inl, camera, reproj_px, gravity_cam=gravity_cam),
         "tilt_deg": round(tilt, 3),
         "altitude_above_ground_m": None if ground_z is None else round(float(pnp.center_world[2] - ground_z), 3),
+        "attitude_prior": gravity_cam is not None,
     }
     ev["confidence"] = round(confidence(ev), 4)
     return ev

@@ -97,7 +97,7 @@ def test_a_pose_outside_the_prior_box_is_refused():
 
 
 def test_low_confidence_names_its_evidence_and_levels_are_ordered(monkeypatch):
-    cal = {"features": list(FEATURES), "model": {"coef": [4.0, 0, 0, 0, 0, 0], "intercept": -4.0 * np.log(30)},
+    cal = {"features": list(FEATURES), "model": {"coef": [4.0] + [0] * (len(FEATURES) - 1), "intercept": -4.0 * np.log(30)},
            "levels": {"strict": {"*": 0.9}, "default": {"*": 0.5, "sift": 0.6}, "permissive": {"*": 0.2}}}
     monkeypatch.setattr("mbl.acceptance.calibration", lambda *a: cal)
     weak = _ev(num_inliers=25, runner_up_inliers=20)  # confidence 0.33 under this model
@@ -117,3 +117,17 @@ def test_the_shipped_calibration_reads_and_gives_probabilities():
     assert 0.0 <= weak["confidence"] < strong["confidence"] <= 1.0
     for lv in ACCEPT_LEVELS:  # stricter levels never ask for less
         assert threshold("strict", "sift") >= threshold(lv, "sift") >= threshold("permissive", "sift")
+
+
+def test_an_attitude_prior_is_evidence_and_old_tilt_rows_carry_it():
+    """PnP that had to agree with the IMU's gravity is one input of the confidence model; bench rows
+    written before the column say it through their +tilt name."""
+    from mbl.acceptance import FEATURES, confidence_features
+    from mbl.bench.rows import evidence_of
+
+    assert FEATURES[-1].startswith("attitude prior")
+    with_prior, without = confidence_features(_ev(attitude_prior=True)), confidence_features(_ev())
+    assert with_prior[-1] == 1.0 and without[-1] == 0.0 and np.array_equal(with_prior[:-1], without[:-1])
+    row = {"matcher": "geoloftr+relight+tilt", "num_inliers": 30, "ev_tilt_deg": 0.1}
+    assert evidence_of(row)["attitude_prior"] is True
+    assert evidence_of({**row, "matcher": "geoloftr+relight"})["attitude_prior"] is False

@@ -81,7 +81,7 @@ def test_cli_refuses_folders_without_rows(tmp_path):
 
 
 def test_rows_are_judged_by_the_installed_calibration(tmp_path, monkeypatch):
-    cal = {"features": list(FEATURES), "model": {"coef": [4.0, 0, 0, 0, 0, 0], "intercept": -4.0 * np.log(30)},
+    cal = {"features": list(FEATURES), "model": {"coef": [4.0] + [0] * (len(FEATURES) - 1), "intercept": -4.0 * np.log(30)},
            "levels": {lv: {"*": 0.5} for lv in ("strict", "default", "permissive")}}
     monkeypatch.setattr("mbl.acceptance.calibration", lambda *a: cal)
     strong, weak = _rows(2)

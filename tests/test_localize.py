@@ -521,7 +521,7 @@ def test_unknown_acceptance_level_is_refused(scene):
 
 
 def test_a_refused_pose_keeps_its_candidate_and_reason(scene, monkeypatch):
-    cal = {"features": list(FEATURES), "model": {"coef": [0.0] * 6, "intercept": 0.0},  # confidence 0.5 for all
+    cal = {"features": list(FEATURES), "model": {"coef": [0.0] * len(FEATURES), "intercept": 0.0},  # confidence 0.5 for all
            "levels": {"strict": {"*": 0.9}, "default": {"*": 0.4}, "permissive": {"*": 0.1}}}
     monkeypatch.setattr("mbl.acceptance.calibration", lambda *a: cal)
     ok = localize(scene.query, scene.map, dtm=scene.dtm, matcher="sift")

@@ -44,7 +44,7 @@ def calibration_rows(folders: list[Path]) -> list[dict]:
     for f in folders:
         if not (Path(f) / "rows").is_dir():
             raise UserError(f"{f}: not a bench accuracy folder (no rows/); pass folders `bench accuracy` wrote")
-        rows += [r for r in read_rows(Path(f)) if r.get("pose_error_m") is not None and r.get("ev_tilt_deg") is not None]
+        rows += [r for r in read_rows(Path(f), judge_rows=False) if r.get("pose_error_m") is not None and r.get("ev_tilt_deg") is not None]
     if not rows:
         raise UserError("no rows with a pose and its evidence in " + ", ".join(map(str, folders)) +
                         "; rerun bench accuracy with this version (older rows lack pose_error_m)")

@@ -12,7 +12,7 @@ from mbl.acceptance import confidence, judge
 
 # localize's evidence about a pose (mbl.acceptance), kept per row to calibrate what "ok" may mean
 EVIDENCE_KEYS = ("confidence", "inlier_ratio", "hull_share", "reprojection_rms_px", "windows_with_inliers", "runner_up_inliers",
-                 "tilt_deg", "altitude_above_ground_m")
+                 "tilt_deg", "altitude_above_ground_m", "attitude_prior")
 
 ROW_FIELDS = ("experiment", "condition", "query", "matcher", "status", "error_m", "error_xy_m", "error_z_m",
               "rotation_error_deg", "num_inliers", "num_matches", "runtime_s", "altitude_m",
@@ -30,6 +30,8 @@ def evidence_of(row: dict) -> dict:
     """A row's evidence in localize's names (the `ev_` columns and the inlier count)."""
     ev = {k[3:]: v for k, v in row.items() if k.startswith("ev_")}
     ev["num_inliers"] = row["num_inliers"]
+    if ev.get("attitude_prior") is None:  # rows older than the column: a +tilt variant had the attitude
+        ev["attitude_prior"] = str(row["matcher"]).endswith("+tilt")
     return ev
 
 
@@ -52,9 +54,9 @@ def judged(row: dict, level: str = "default") -> dict:
     return row
 
 
-def read_rows(folder: Path) -> list[dict]:
+def read_rows(folder: Path, judge_rows: bool = True) -> list[dict]:
     """All complete rows of a results folder (every shard's file; a torn last line is ignored), judged
-    by the installed acceptance calibration."""
+    by the installed acceptance calibration (or as written: what a new calibration is fitted on)."""
     rows: dict[tuple, dict] = {}
     for p in sorted((folder / "rows").glob("*.jsonl")):
         for line in p.read_text().splitlines():
@@ -62,7 +64,7 @@ def read_rows(folder: Path) -> list[dict]:
                 row = json.loads(line)
             except json.JSONDecodeError:
                 continue
-            rows[row_key(row)] = judged(row)
+            rows[row_key(row)] = judged(row) if judge_rows else row
     return list(rows.values())
 
 
