@@ -91,6 +91,7 @@ fi
 if [ "$STAGE" = tuned ]; then  # the relit pair continued with ALIKED's pretrained blocks trained too, at 0.3x the
   # rate (config aliked-tuned): the fine stage's precision is what limits the relit pair (docs/models.md)
   T=$OUT/triplets-relit
+  # (session 7: 400 steps asked, both best at step 200; the Geo-LoFTR stopped at 214 for the budget)
   OUT_T=$T train geoloftr aliked-tuned "$R/geoloftr-tuned" --init "$R/geoloftr-relit/last.pt" --steps "$STEPS" \
     --lr 1e-4 --backbone-lr-scale 0.3 --geo-lr-scale 10 --gate-lr 0.01 --warmup 10 --val-every 50 --ckpt-every 25 &
   OUT_T=$T train loftr aliked-tuned "$R/loftr-tuned" --init "$R/loftr-relit/last.pt" --steps "$STEPS" --lr 1e-4 \
@@ -98,9 +99,12 @@ if [ "$STAGE" = tuned ]; then  # the relit pair continued with ALIKED's pretrain
   wait
 fi
 if want ship; then  # model only: the stage-2 pair at its step 300 (stage 3 did not beat it: docs/models.md), and
-  # the relit pair (after `relit`) for map windows relit to the query's sun
+  # for map windows relit to the query's sun the tuned pair at its best validation (step 200 of both; after
+  # `relit` and `tuned`), else the relit pair
+  relit_geo=geoloftr-relit/last relit_loftr=loftr-relit/last
+  [ -f "$R/geoloftr-tuned/best.pt" ] && [ -f "$R/loftr-tuned/best.pt" ] && relit_geo=geoloftr-tuned/best relit_loftr=loftr-tuned/best
   for ship in "geoloftr-ft/step300 geoloftr_aliked plain" "loftr-ft/step300 loftr_aliked plain" \
-              "geoloftr-relit/last geoloftr_aliked_relit relit" "loftr-relit/last loftr_aliked_relit relit"; do
+              "$relit_geo geoloftr_aliked_relit relit" "$relit_loftr loftr_aliked_relit relit"; do
     read -r run name input <<< "$ship"
     [ -f "$R/$run.pt" ] || continue
     $PY -c "import sys; from geoloftr.checkpoints import load_model, read_checkpoint, save_checkpoint
