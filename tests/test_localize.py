@@ -312,12 +312,14 @@ def _bad_inputs(scene, tmp):
         "tilt prior up": ([q, "--map", m, "--dtm", d, "--tilt-prior", "95,0"], "within (-90, 90)"),
         "tilt prior count": ([q, "--map", m, "--dtm", d, "--tilt-prior", "1"], "expected 2 comma-separated"),
         "tilt sigma": ([q, "--map", m, "--dtm", d, "--tilt-prior", "0,0", "--tilt-sigma", "0"], "positive number"),
+        "tilt sigma alone": ([q, "--map", m, "--dtm", d, "--tilt-sigma", "0.2"], "give the attitude too"),
     }
 
 
 BAD = ["missing query", "unreadable query", "missing map", "no georeferencing", "no camera", "no intrinsics",
        "camera size", "dtm crs", "dtm coverage", "small query", "prior outside", "prior syntax", "no elevation",
-       "unknown matcher", "tilt prior nan", "tilt prior up", "tilt prior count", "tilt sigma"]
+       "unknown matcher", "tilt prior nan", "tilt prior up", "tilt prior count", "tilt sigma",
+       "tilt sigma alone"]
 
 
 @pytest.mark.parametrize("case", BAD)

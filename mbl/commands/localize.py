@@ -87,6 +87,8 @@ def register(app: typer.Typer) -> None:
         """
         from mbl.localize import LocalizeConfig, load_config, localize
 
+        if tilt_sigma is not None and tilt_prior is None:
+            raise UserError("--tilt-sigma is the accuracy of --tilt-prior: give the attitude too (--tilt-prior PITCH,ROLL)")
         cfg = LocalizeConfig() if config is None else load_config(config)
         flags = {"search_size_m": search_size, "accept": accept, "tilt_prior_sigma_deg": tilt_sigma}
         cfg = replace(cfg, **{k: v for k, v in flags.items() if v is not None})
