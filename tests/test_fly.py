@@ -4,6 +4,7 @@ the gate against an injected wrong fix, the VIO model and the filter, and bad in
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import shutil
@@ -117,6 +118,22 @@ def test_a_rerun_resumes_and_gives_the_same_trajectory(site, flight, tmp_path):
     timeless = lambda rows: [{k: v for k, v in r.items() if k != "localize_s"} for r in rows]  # noqa: E731
     assert timeless(_csv(copy / "trajectory.csv")) == timeless(_csv(out / "trajectory.csv"))  # fix 2 localized anew
     assert again["fused_final_error_m"] == s["fused_final_error_m"]
+
+
+@pytest.mark.slow
+def test_an_imu_attitude_reaches_each_fixs_pnp(site, flight, tmp_path):
+    """With --imu-tilt-sigma each fix is localized with the true pitch and roll plus the IMU's error (drawn
+    per fix, the same on a rerun), and the flight stays as well bounded."""
+    _, plan, _ = flight
+    cfg = dataclasses.replace(CONFIG, imu_tilt_sigma_deg=0.2, whole_map_fixes=0)
+    s = fly(tmp_path / "imu", site=site.folder, plan=plan, config=cfg, progress=False)
+    fixes = sorted((tmp_path / "imu" / "fixes").glob("fix_*.json"))
+    assert fixes
+    for path in fixes:
+        r = json.loads(path.read_text())
+        assert r["tilt_prior_deg"] is not None and r["config"]["tilt_prior_sigma_deg"] == 0.2
+        assert max(abs(v) for v in r["tilt_prior_deg"]) < 5.0  # attitude perturbations of 1 deg plus 0.2
+    assert s["fixes_accepted"] >= 3 and s["wrong_fixes_accepted"] == 0 and s["fused_final_error_m"] < BOUND_M
 
 
 @pytest.mark.slow

@@ -59,6 +59,10 @@ def register(app: typer.Typer) -> None:
                                           "standard deviations of the filter's predicted position (number)."),
         whole_map_fixes: int = typer.Option(1, "--whole-map-fixes", help="Localize the first N fixes over the whole "
                                             "map too (no position prior), to report the time beside the prior's."),
+        imu_tilt_sigma: Optional[float] = typer.Option(None, "--imu-tilt-sigma", help="Give each fix's PnP the IMU's "
+                                                       "attitude (true pitch and roll plus this error, degrees, 1 "
+                                                       "sigma per axis; localize --tilt-prior); default: PnP "
+                                                       "without it."),
         seed: int = typer.Option(0, "--seed", help="Random seed of the plan, VIO errors and attitude (integer)."),
         size: str = typer.Option("640x480", "--size", help="Observation size WIDTHxHEIGHT, pixels (the MARTIAN "
                                  "camera's field of view: 32 mm lens, 80 mm sensor)."),
@@ -86,7 +90,8 @@ def register(app: typer.Typer) -> None:
                       relight=relight,
                       prior_sigmas=prior_sigma, seed=seed, camera=PinholeCamera.from_lens(w, h, 32.0, 80.0),
                       render=RenderSettings(engine=engine, device=device, samples=samples),
-                      vio=replace(VioConfig(), drift=vio_drift), whole_map_fixes=whole_map_fixes)
+                      vio=replace(VioConfig(), drift=vio_drift), whole_map_fixes=whole_map_fixes,
+                      imu_tilt_sigma_deg=imu_tilt_sigma)
         s = fly(out_dir, site=site, map_path=map_path, plan=plan, config=cfg)
         out.print(f"{s['distance_m']:.0f} m flown: VIO-only {s['vio_final_error_m']:.1f} m off at the end, fused "
                   f"{s['fused_final_error_m']:.2f} m (p95 {s['fused_p95_error_m']:.2f} m); fixes accepted "

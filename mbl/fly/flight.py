@@ -72,6 +72,9 @@ class FlyConfig:
     vio: VioConfig = VioConfig()
     filter: FilterConfig = FilterConfig()
     attitude_sigma_deg: float = 1.0  # pitch, roll and yaw perturbations (ours)
+    # the IMU's attitude error (1 sigma per axis, degrees): with a value, each fix's PnP is given the true
+    # pitch and roll plus that noise (localize --tilt-prior); None: PnP without the attitude (the paper's)
+    imu_tilt_sigma_deg: float | None = None
     whole_map_fixes: int = 1  # localize the first N fixes on the whole map too, to compare the time
     wrong_fix_m: float = 5.0  # a fix this far from the truth is wrong (the issue's measure)
 
@@ -87,6 +90,9 @@ class FlyConfig:
             raise UserError(f"unknown matcher {self.matcher!r}; use one of: {', '.join(MATCHERS)}")
         if self.seed < 0:
             raise UserError(f"--seed {self.seed}: a non-negative integer")
+        if self.imu_tilt_sigma_deg is not None and not (math.isfinite(self.imu_tilt_sigma_deg)
+                                                         and self.imu_tilt_sigma_deg > 0):
+            raise UserError(f"--imu-tilt-sigma {self.imu_tilt_sigma_deg}: a positive number of degrees")
         if self.whole_map_fixes < 0:
             raise UserError(f"whole-map fixes {self.whole_map_fixes}: 0 or more")
         self.vio.check()
@@ -254,7 +260,8 @@ def _localize_config(cfg: FlyConfig, grid: Grid, altitude_m: float) -> LocalizeC
     """Map windows as wide as the query's ground footprint (at 100 m over a 0.25 m map: 1000 px, about
     localize's default 1024): a search box smaller than a window gets one window, centred on it."""
     width_m = altitude_m * cfg.camera.width / cfg.camera.fx
-    return LocalizeConfig(window_width_px=max(64, int(round(width_m / grid.res))))
+    tilt = {} if cfg.imu_tilt_sigma_deg is None else {"tilt_prior_sigma_deg": cfg.imu_tilt_sigma_deg}
+    return LocalizeConfig(window_width_px=max(64, int(round(width_m / grid.res))), **tilt)
 
 
 def _fly_loop(out: Path, renderer: SiteRenderer, map_path: Path, grid: Grid, traj: Trajectory, vio, fix_idx,
@@ -298,10 +305,15 @@ def _fix(out: Path, renderer: SiteRenderer, map_path: Path, grid: Grid, traj: Tr
     # VIO's heading, with its error, less the bias the filter has learnt
     yaw = float((traj.yaw_deg[k] + vio.heading_error_deg[k] - np.degrees(filt.heading_bias_rad)) % 360.0)
     fix.update(prior_xy=prior, prior_sigma_m=sigma, yaw_prior_deg=yaw)
+    tilt = None
+    if cfg.imu_tilt_sigma_deg is not None:  # the IMU's pitch and roll: the truth plus its error, per fix
+        err = np.random.default_rng([cfg.seed, i, 17]).normal(0.0, cfg.imu_tilt_sigma_deg, 2)
+        tilt = [float(traj.pitch_deg[k] + err[0]), float(traj.roll_deg[k] + err[1])]
+        fix.update(tilt_prior_deg=tilt)
     if not _inside(grid.bounds, *prior):
         return {**fix, "status": "rejected", "reason": "localize: the estimate lies outside the map"}
     r = _localize_cached(out / "fixes" / f"{fid}.json", query, map_path, grid, cfg, s, sun,
-                         dict(prior=tuple(prior), prior_sigma=tuple(sigma), yaw_prior_deg=yaw),
+                         dict(prior=tuple(prior), prior_sigma=tuple(sigma), yaw_prior_deg=yaw, tilt_prior_deg=tilt),
                          traj.altitude_m[k])
     c0, r0, c1, r1 = r["search_area_px"]
     fix.update(inliers=int(r.get("num_inliers", 0)), localize_s=float(r["runtime_s"]["total"]),
@@ -328,7 +340,7 @@ def _localize_cached(path: Path, query: Path, map_path: Path, grid: Grid, cfg: F
         r = read_json(path)
         want = {"prior": list(prior["prior"]) if prior.get("prior") else None,
                 "prior_sigma": list(prior["prior_sigma"]) if prior.get("prior_sigma") else None,
-                "yaw_prior_deg": prior["yaw_prior_deg"]}
+                "yaw_prior_deg": prior["yaw_prior_deg"], "tilt_prior_deg": prior["tilt_prior_deg"]}
         if all(r.get(key) == v for key, v in want.items()):
             return r
     depth = MapFiles(map_path).depth
