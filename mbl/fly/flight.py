@@ -359,7 +359,8 @@ def _whole_map(out: Path, map_path: Path, grid: Grid, fixes: list[dict], cfg: Fl
         sun = meta["sun"]
         r = _localize_cached(out / "fixes" / f"{fix['id']}_whole_map.json", query, map_path, grid, cfg, s,
                              Sun(sun["elevation_deg"], sun["azimuth_deg"]),
-                             dict(prior=None, prior_sigma=None, yaw_prior_deg=fix["yaw_prior_deg"]),
+                             dict(prior=None, prior_sigma=None, yaw_prior_deg=fix["yaw_prior_deg"],
+                                  tilt_prior_deg=fix.get("tilt_prior_deg")),
                              meta["altitude_agl"])
         err = None
         if r["status"] == "ok":
