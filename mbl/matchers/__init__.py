@@ -50,11 +50,11 @@ def shipped_weights() -> list[Path]:
     return sorted(p for root in roots if root.is_dir() for p in root.glob("*.pt"))
 
 
-# SIFT stays the default (issue 12, docs/results.md): the Geo-LoFTR trained across the suns on this
-# project's CPU budget localizes at the query's own sun (4 of 8 within 1 m) and not once the sun has moved
-# 45 deg or more, where SIFT also fails; DISK+LightGlue (with --relight when the flight's sun is known) is
-# the robust choice there, at several times SIFT's cost, so it is recommended rather than made the default.
-# Switch this to "geoloftr" when weights that win under a moved sun ship.
+# SIFT stays the default (issue 12, docs/results.md, session 7): the shipped Geo-LoFTR (relit, tuned)
+# localizes 7 of 8 sun-az queries within 1 m at the map's own sun but 1 of 24 once the sun has moved 90 deg
+# or more under the paper's PnP; given the IMU's attitude (--tilt-prior) it reaches 17 of 24, and
+# DISK+LightGlue relit 18 of 24 (8 of 8 at dawn against its 4), so DISK+LightGlue with --relight is the
+# moved-sun advice, at several times SIFT's cost. Switch this to "geoloftr" when weights that win ship.
 DEFAULT_MATCHER = "sift"
 
 
