@@ -31,6 +31,8 @@ import numpy as np
 from martian_cli.errors import UserError
 from martian_cli.frames import PinholeCamera
 
+from .gravity_pnp import best_gravity_pose
+
 CALIBRATION_FILE = Path(__file__).with_name("acceptance.json")
 ACCEPT_LEVELS = ("strict", "default", "permissive")
 WRONG_M = 5.0  # a pose farther than this from the truth is a wrong fix (issue 14)
@@ -145,8 +147,6 @@ def runner_up_inliers(pts_world: np.ndarray, uv: np.ndarray, inliers: np.ndarray
         return 0
     obj = pts_world[rest] - pts_world[rest].mean(axis=0)
     if gravity_cam is not None:
-        from .gravity_pnp import best_gravity_pose
-
         return best_gravity_pose(obj, uv[rest].astype(np.float64), camera.K, gravity_cam, iterations, reproj_px)[0]
     try:
         found, _, _, idx = cv2.solvePnPRansac(obj, uv[rest].astype(np.float64), camera.K, None,

@@ -194,10 +194,9 @@ class PnPResult:
 def solve_pnp(pts_world: np.ndarray, uv: np.ndarray, camera: PinholeCamera, iterations: int = 1000,
               reproj_px: float = 1.5, confidence: float = 0.999, min_inliers: int = 12) -> PnPResult:
     """RANSAC-PnP, then Levenberg-Marquardt refinement on the inliers."""
-    pts_world = np.asarray(pts_world, dtype=np.float64).reshape(-1, 3)
-    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
-    if len(uv) < max(6, min_inliers):
-        return PnPResult(False, f"too few matches for PnP ({len(uv)} < {max(6, min_inliers)})")
+    pts_world, uv, short = pnp_inputs(pts_world, uv, min_inliers)
+    if short:
+        return short
     # map coordinates can be ~1e6 m from the CRS origin: solve in a local frame for conditioning
     origin = pts_world.mean(axis=0)
     obj = pts_world - origin
@@ -221,10 +220,24 @@ def solve_pnp(pts_world: np.ndarray, uv: np.ndarray, camera: PinholeCamera, iter
         return PnPResult(False, f"only {int(inl.sum())} inliers after refinement (need {min_inliers})")
     R_cam_from_world, _ = cv2.Rodrigues(rvec)
     R = R_cam_from_world.T
-    center = -R @ tvec.ravel() + origin
+    return pnp_result(R, -R @ tvec.ravel() + origin, pts_world, inl, err)
+
+
+def pnp_inputs(pts_world, uv, min_inliers: int) -> tuple[np.ndarray, np.ndarray, PnPResult | None]:
+    """The matches as float64 arrays, and a failed result when there are too few for any PnP."""
+    pts_world = np.asarray(pts_world, dtype=np.float64).reshape(-1, 3)
+    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    need = max(6, min_inliers)
+    short = PnPResult(False, f"too few matches for PnP ({len(uv)} < {need})") if len(uv) < need else None
+    return pts_world, uv, short
+
+
+def pnp_result(R_world_from_cam: np.ndarray, center: np.ndarray, pts_world: np.ndarray, inl: np.ndarray,
+               err: np.ndarray) -> PnPResult:
+    """A solved pose with its inliers and RMS, refused when it cannot be a camera over the ground it sees
+    (below the matched points, or looking up: a RANSAC artefact, not a pose)."""
     rms = float(np.sqrt(np.mean(err[inl] ** 2)))
-    # a camera below the points it sees, or looking up, is a RANSAC artefact, not a pose
-    if R[2, 2] >= 0 or center[2] <= np.median(pts_world[inl, 2]):
+    if R_world_from_cam[2, 2] >= 0 or center[2] <= np.median(pts_world[inl, 2]):
         return PnPResult(False, "PnP gave an implausible pose (camera not above the matched ground, "
-                                "looking down)", R, center, inl, rms)
-    return PnPResult(True, "", R, center, inl, rms)
+                                "looking down)", R_world_from_cam, center, inl, rms)
+    return PnPResult(True, "", R_world_from_cam, center, inl, rms)

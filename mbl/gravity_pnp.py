@@ -16,7 +16,7 @@ from scipy.optimize import least_squares
 
 from martian_cli.frames import PinholeCamera
 
-from .geometry import PnPResult
+from .geometry import PnPResult, pnp_inputs, pnp_result
 
 DOWN = np.array([0.0, 0.0, -1.0])
 _CHUNK = 256  # hypotheses scored at once (memory: CHUNK x matches x 3 floats)
@@ -126,10 +126,9 @@ def solve_pnp_gravity(pts_world: np.ndarray, uv: np.ndarray, camera: PinholeCame
                       seed: int = 0) -> PnPResult:
     """Two-point RANSAC with the camera's gravity direction `gravity_cam` (unit, camera frame; from the
     IMU, good to about `sigma_deg`), then the refinement above. Seeded: the same matches give the same pose."""
-    pts_world = np.asarray(pts_world, dtype=np.float64).reshape(-1, 3)
-    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
-    if len(uv) < max(6, min_inliers):
-        return PnPResult(False, f"too few matches for PnP ({len(uv)} < {max(6, min_inliers)})")
+    pts_world, uv, short = pnp_inputs(pts_world, uv, min_inliers)
+    if short:
+        return short
     origin = pts_world.mean(axis=0)  # map coordinates are ~1e6 m from the CRS origin: a local frame
     X = pts_world - origin
     K = camera.K
@@ -142,10 +141,4 @@ def solve_pnp_gravity(pts_world: np.ndarray, uv: np.ndarray, camera: PinholeCame
     R_wc, C, inl = _refine(X, uv, K, R_best, C_best, g, sigma_deg, reproj_px, inl)
     if inl.sum() < min_inliers:
         return PnPResult(False, f"only {int(inl.sum())} inliers after refinement (need {min_inliers})")
-    err = _errors(R_wc[None], C[None], X, uv, K)[0]
-    rms = float(np.sqrt(np.mean(err[inl] ** 2)))
-    center = C + origin
-    if R_wc[2, 2] >= 0 or center[2] <= np.median(pts_world[inl, 2]):
-        return PnPResult(False, "PnP gave an implausible pose (camera not above the matched ground, "
-                                "looking down)", R_wc, center, inl, rms)
-    return PnPResult(True, "", R_wc, center, inl, rms)
+    return pnp_result(R_wc, C + origin, pts_world, inl, _errors(R_wc[None], C[None], X, uv, K)[0])
