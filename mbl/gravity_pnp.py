@@ -3,9 +3,9 @@
 With the down direction known in the camera frame, a pose has four unknowns (heading and position), and
 two correspondences fix it (a closed form below; Kukelova et al. 2010 list such solvers). A RANSAC over
 pairs finds the pose at inlier ratios where the 6-DoF solver's larger samples almost never come out clean:
-pooled over a 1 km search area, a learned matcher under a moved sun sends PnP 5-15% right matches
-(docs/results.md). The pose is then refined in all six degrees of freedom on its inliers, the attitude
-held to the IMU's within its standard deviation, so a noisy IMU does not override the image.
+pooled over a 1 km search area, a learned matcher under a moved sun sends PnP 7-17% matches within 3 px
+of the truth (docs/results.md). The pose is then refined in all six degrees of freedom on its inliers,
+the attitude held to the IMU's within its standard deviation, so a noisy IMU does not override the image.
 """
 
 from __future__ import annotations
