@@ -36,6 +36,9 @@ from .gravity_pnp import best_gravity_pose
 CALIBRATION_FILE = Path(__file__).with_name("acceptance.json")
 ACCEPT_LEVELS = ("strict", "default", "permissive")
 WRONG_M = 5.0  # a pose farther than this from the truth is a wrong fix (issue 14)
+# the calibration's thresholds are per variant name NAME[+relight][+tilt], as `bench` names its runs
+RELIGHT_SUFFIX = "+relight"  # matched against the map relit to the query's sun
+TILT_SUFFIX = "+tilt"  # PnP given the camera's attitude (an IMU's pitch and roll)
 
 
 @dataclass(frozen=True)
@@ -86,6 +89,11 @@ def confidence(ev: dict, model: dict | None = None) -> float:
     model = model or calibration()["model"]
     z = float(np.dot(model["coef"], confidence_features(ev)) + model["intercept"])
     return 1.0 / (1.0 + math.exp(-max(min(z, 50.0), -50.0)))
+
+
+def variant_name(matcher: str, relight: bool, tilt: bool) -> str:
+    """The name a localization's pose is calibrated under: sift, sift+relight, sift+relight+tilt, ..."""
+    return matcher + (RELIGHT_SUFFIX if relight else "") + (TILT_SUFFIX if tilt else "")
 
 
 def threshold(level: str, matcher: str) -> float:

@@ -22,6 +22,13 @@ DOWN = np.array([0.0, 0.0, -1.0])
 _CHUNK = 256  # hypotheses scored at once (memory: CHUNK x matches x 3 floats)
 
 
+def imu_tilt_reading(pitch_deg: float, roll_deg: float, sigma_deg: float, seed) -> tuple[float, float]:
+    """What an IMU reports of a camera's (pitch, roll): the truth plus Gaussian noise of `sigma_deg` per
+    axis, from the stream `seed` (any numpy seed: the bench and `fly` fix theirs so reruns agree)."""
+    dp, dr = np.random.default_rng(seed).normal(0.0, sigma_deg, 2)
+    return float(pitch_deg + dp), float(roll_deg + dr)
+
+
 def _rot_z(theta: np.ndarray) -> np.ndarray:
     """[..., 3, 3] rotations about world up by theta (radians, counterclockwise seen from above)."""
     c, s = np.cos(theta), np.sin(theta)

@@ -24,7 +24,7 @@ from martian_cli.frames import MARTIAN_CAMERA, Grid, MarsCRS, camera_from_dict, 
 from martian_cli.geotiff import read_grid, write_geotiff
 from martian_cli.site import resample_to, sample_bilinear
 from martian_cli.synth import ORTHO_DN_PER_ALBEDO
-from mbl.acceptance import FEATURES
+from mbl.acceptance import FEATURES, threshold
 from mbl.cache import FeatureCache
 from mbl.cli import app
 from mbl.geometry import intersect_terrain
@@ -101,8 +101,10 @@ def test_a_tilt_prior_gives_pnp_the_gravity_direction(scene, tmp_path):
     assert_localized(r, scene)
     assert r["tilt_prior_deg"] == [4.0, -3.0] and r["config"]["tilt_prior_sigma_deg"] == 0.2
     assert abs(r["evidence"]["tilt_deg"] - float(np.degrees(np.arccos(-scene.R[2, 2])))) < 0.3
+    assert r["acceptance"] == {"calibrated_as": "sift+tilt", "level": "default",
+                               "threshold": round(threshold("default", "sift+tilt"), 4)}
     plain = localize(scene.query, scene.map, dtm=scene.dtm, matcher="sift")
-    assert plain["tilt_prior_deg"] is None
+    assert plain["tilt_prior_deg"] is None and plain["acceptance"]["calibrated_as"] == "sift"
 
 
 @pytest.mark.parametrize("yaw", [20.0, -135.0, 90.0])

@@ -31,7 +31,9 @@ import numpy as np
 from martian_cli.errors import UserError
 from martian_cli.fileio import parse_shard, read_json, write_json
 from martian_cli.layout import sidecar_of
+from mbl.acceptance import RELIGHT_SUFFIX, TILT_SUFFIX
 from mbl.cache import FeatureCache
+from mbl.gravity_pnp import imu_tilt_reading
 from mbl.matchers.base import Matcher
 
 from .experiments import (
@@ -47,7 +49,6 @@ from .rows import EVIDENCE_KEYS, RowWriter, judged, read_rows, row_key
 
 FEATURE_MEMORY_BYTES = 4 << 30  # one map's window features per matcher (30 full-size LoFTR windows ~1.3 GB)
 RELIT_MEMORY_BYTES = 512 << 20  # relit areas kept in memory (a paper-size 1 km^2 area: 17 MB at 8 bits)
-RELIGHT_SUFFIX = "+relight"
 # ------------------------------------------------------------------------------------ configuration
 
 def experiment_config(exp: Experiment, protocol: Protocol, renders: BenchRenders, localize_config) -> dict:
@@ -154,9 +155,8 @@ def default_matchers(weights: dict[str, str]) -> list[str]:
 
 
 SFS_RELIGHT_SUFFIX = "+sfs" + RELIGHT_SUFFIX  # relit from the DTM refined by shape from shading
-# last of all: PnP given the camera's attitude as an IMU measures it (the true pitch and roll plus
-# Gaussian noise of the protocol's tilt_noise_deg per axis; mbl.gravity_pnp)
-TILT_SUFFIX = "+tilt"
+# TILT_SUFFIX comes last of all: PnP given the camera's attitude as an IMU measures it (the true pitch and
+# roll plus Gaussian noise of the protocol's tilt_noise_deg per axis; mbl.gravity_pnp)
 
 
 def split_variant(name: str) -> tuple[str, bool]:
@@ -320,10 +320,8 @@ class RelitStore(FeatureCache):
 def imu_tilt(query_meta: dict, cond: Condition, i: int, noise_deg: float) -> tuple[float, float]:
     """The query camera's (pitch, roll) as an IMU would give them: the truth plus Gaussian noise of
     `noise_deg` per axis, drawn from a stream fixed by the condition and the query (reruns agree)."""
-    rng = np.random.default_rng([zlib.crc32(cond.key.encode()), i])
     pitch, roll = (float(query_meta.get(k, 0.0)) for k in ("pitch_deg", "roll_deg"))
-    dp, dr = rng.normal(0.0, noise_deg, 2)
-    return pitch + float(dp), roll + float(dr)
+    return imu_tilt_reading(pitch, roll, noise_deg, [zlib.crc32(cond.key.encode()), i])
 
 
 def _localize_units(exp: Experiment, units, variants: list[Variant], renders: BenchRenders, lcfg, done: set,

@@ -13,7 +13,7 @@ import numpy as np
 
 from martian_cli.errors import UserError
 from martian_cli.fileio import atomic_path, read_json
-from mbl.acceptance import WRONG_M
+from mbl.acceptance import RELIGHT_SUFFIX, TILT_SUFFIX, WRONG_M
 
 from .experiments import AZ_LABEL, PROTOCOLS, Experiment, altitude_bins, get_experiment, in_bin
 from .plots import accuracy_at, accuracy_plot, cdf_plot, display_name, errors_of
@@ -160,10 +160,10 @@ def _summary(folder: Path, rows, exp: Experiment, configs, matchers, bins, plots
         "geoloftr, Fine-LoFTR = loftr, SIFT = sift.",
         *(["- NAME+relight: NAME on the map relit from its render sun to the query's from the product DTM "
            "(`localize --relight`, docs/relight.md); the paper has no such baseline."]
-          if any("+relight" in m for m in matchers) else []),
+          if any(RELIGHT_SUFFIX in m for m in matchers) else []),
         *([f"- NAME+tilt: PnP given the camera's attitude as an IMU measures it (the true pitch and roll plus "
            f"{p.get('tilt_noise_deg', '?')} deg of noise per axis, 1 sigma; `localize --tilt-prior`); the paper's PnP "
-           "has no attitude."] if any(m.endswith("+tilt") for m in matchers) else []),
+           "has no attitude."] if any(m.endswith(TILT_SUFFIX) for m in matchers) else []),
         "",
         *_at_a_glance(rows, exp, matchers),
         "## Accuracy per condition",

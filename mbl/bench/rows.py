@@ -8,7 +8,7 @@ import json
 import os
 from pathlib import Path
 
-from mbl.acceptance import confidence, judge
+from mbl.acceptance import TILT_SUFFIX, confidence, judge
 
 # localize's evidence about a pose (mbl.acceptance), kept per row to calibrate what "ok" may mean
 EVIDENCE_KEYS = ("confidence", "inlier_ratio", "hull_share", "reprojection_rms_px", "windows_with_inliers", "runner_up_inliers",
@@ -31,7 +31,7 @@ def evidence_of(row: dict) -> dict:
     ev = {k[3:]: v for k, v in row.items() if k.startswith("ev_")}
     ev["num_inliers"] = row["num_inliers"]
     if ev.get("attitude_prior") is None:  # rows older than the column: a +tilt variant had the attitude
-        ev["attitude_prior"] = str(row["matcher"]).endswith("+tilt")
+        ev["attitude_prior"] = str(row["matcher"]).endswith(TILT_SUFFIX)
     return ev
 
 

@@ -30,6 +30,7 @@ import numpy as np
 from martian_cli.errors import UserError
 from martian_cli.fileio import atomic_path, write_json
 from martian_cli.progress import progress_bar
+from mbl.acceptance import RELIGHT_SUFFIX
 
 from .plots import _save, display_name, line_style
 
@@ -105,7 +106,7 @@ def run_sun_val(triplets: str | os.PathLike, out: str | os.PathLike, matchers: d
     if relit is not None:
         rds = _dataset(relit)
         _same_triplets(plain, rds, relit)
-        sets.append(("+relight", rds))
+        sets.append((RELIGHT_SUFFIX, rds))
     # one matcher per row label, built before any work (it fails early); on relit windows loftr/geoloftr
     # take the shipped weights trained on relit windows, as `localize --relight` does
     built = {label + suffix: make_matcher(name, weights, relit=bool(suffix))

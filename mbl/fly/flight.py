@@ -32,6 +32,7 @@ from martian_cli.progress import progress_bar
 from martian_cli.render import MapRequest, SiteRenderer, check_elevation, make_sun, write_map, write_observation
 from martian_cli.site import Site, load_site, sample_bilinear
 from martian_cli.sun import Sun, sun_for
+from mbl.gravity_pnp import imu_tilt_reading
 from mbl.localize import LocalizeConfig, localize, resolve_map_sun
 from mbl.matchers import MATCHERS, MOVED_SUN_MATCHER
 
@@ -307,8 +308,7 @@ def _fix(out: Path, renderer: SiteRenderer, map_path: Path, grid: Grid, traj: Tr
     fix.update(prior_xy=prior, prior_sigma_m=sigma, yaw_prior_deg=yaw)
     tilt = None
     if cfg.imu_tilt_sigma_deg is not None:  # the IMU's pitch and roll: the truth plus its error, per fix
-        err = np.random.default_rng([cfg.seed, i, 17]).normal(0.0, cfg.imu_tilt_sigma_deg, 2)
-        tilt = [float(traj.pitch_deg[k] + err[0]), float(traj.roll_deg[k] + err[1])]
+        tilt = list(imu_tilt_reading(traj.pitch_deg[k], traj.roll_deg[k], cfg.imu_tilt_sigma_deg, [cfg.seed, i, 17]))
         fix.update(tilt_prior_deg=tilt)
     if not _inside(grid.bounds, *prior):
         return {**fix, "status": "rejected", "reason": "localize: the estimate lies outside the map"}

@@ -30,7 +30,7 @@ from martian_cli.errors import UserError
 from martian_cli.fileio import write_json
 from martian_cli.frames import gravity_in_camera
 
-from ..acceptance import ACCEPT_LEVELS
+from ..acceptance import ACCEPT_LEVELS, variant_name
 from ..cache import FeatureCache
 from ..geometry import open_elevation
 from ..matchers import Matcher, default_matcher, make_matcher
@@ -140,8 +140,7 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
     if viz is not None and fields["windows_used"]:
         draw_matches(viz, inputs.image, cam, sol, grid, elevation)
     prior_box = None if prior is None else area.grid(grid).bounds
-    # the acceptance thresholds are calibrated per bench variant name (NAME[+relight][+tilt])
-    label = m.name + ("+relight" if relight else "") + ("+tilt" if tilt_prior_deg is not None else "")
+    label = variant_name(m.name, relight, tilt_prior_deg is not None)
     reason, pose = verdict(sol, fields.get("evidence"), label, cfg, prior_box, grid)
     return _finish(record, times, t_start, out, reason, **pose, **fields)
 

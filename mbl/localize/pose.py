@@ -10,7 +10,7 @@ import numpy as np
 from martian_cli.errors import UserError
 from martian_cli.frames import Grid, PinholeCamera
 
-from ..acceptance import judge, pose_evidence, position_covariance
+from ..acceptance import judge, pose_evidence, position_covariance, threshold
 from ..geometry import Elevation, PnPResult, solve_pnp
 from ..gravity_pnp import solve_pnp_gravity
 from .config import LocalizeConfig
@@ -99,11 +99,14 @@ def verdict(sol: PoseSolution, evidence: dict | None, matcher_label: str, cfg: L
     R = [[float(v) for v in row] for row in pnp.R_world_from_cam]
     C = [float(v) for v in pnp.center_world]
     refused = judge(evidence, matcher_label, cfg.accept, pnp.center_world, prior_box, cfg.plausibility)
+    # which calibrated threshold the confidence met (or missed), for a user who wants another level
+    accept = {"calibrated_as": matcher_label, "level": cfg.accept,
+              "threshold": round(threshold(cfg.accept, matcher_label), 4)}
     if refused:
-        return refused, {"candidate_center_world": C, "candidate_R_world_from_cam": R}
+        return refused, {"candidate_center_world": C, "candidate_R_world_from_cam": R, "acceptance": accept}
     lat, lon = grid.crs.to_latlon(pnp.center_world[0], pnp.center_world[1])
     return None, {"center_world": C, "R_world_from_cam": R, "lat": float(lat), "lon": float(lon),
-                  "reprojection_rms_px": round(pnp.rms_px, 4)}
+                  "reprojection_rms_px": round(pnp.rms_px, 4), "acceptance": accept}
 
 
 def ground_z(grid: Grid, elevation: Elevation, center_world) -> float | None:
