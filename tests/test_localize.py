@@ -224,6 +224,27 @@ def test_blank_query_fails_with_a_reason(scene, tmp_path, value, reason):
     assert pose["status"] == "failed" and reason in pose["reason"] and "center_world" not in pose
 
 
+@pytest.mark.parametrize("query_sun, hinted", [((10.0, 90.0), True), ((38.0, 265.0), False)])
+def test_a_failure_under_a_moved_sun_suggests_relighting(scene, tmp_path, query_sun, hinted):
+    """Both suns known from the metadata and far apart: the failed run says so and what to try."""
+    ortho = scene.site.ortho()
+    write_geotiff(tmp_path / "m.tif", ortho.data, ortho.grid)
+    write_json(tmp_path / "m.json", {"sun": {"elevation_deg": 40.0, "azimuth_deg": 270.0}})
+    q = tmp_path / "grey.png"
+    cv2.imwrite(str(q), np.full((480, 640), 128, np.uint8))
+    meta = json.loads((scene.folder / "q.json").read_text())
+    write_json(tmp_path / "grey.json", {**meta, "sun": {"elevation_deg": query_sun[0], "azimuth_deg": query_sun[1]}})
+    res = runner.invoke(app, ["localize", str(q), "--map", str(tmp_path / "m.tif"), "--dtm", str(scene.dtm),
+                              "--matcher", "sift", "--out", str(tmp_path / "pose.json")])
+    assert res.exit_code == 0, res.output
+    assert "failed:" in res.output
+    if hinted:
+        assert "hint: the map's sun (EL 40, AZ 270) and the flight's (EL 10, AZ 90)" in res.output
+        assert "--relight --matcher disk-lg" in res.output and "--tilt-prior" in res.output
+    else:
+        assert "hint" not in res.output
+
+
 def test_windows_without_elevation_are_skipped(scene, tmp_path):
     g = read_grid(scene.dtm)
     holes = write_geotiff(tmp_path / "holes.tif", np.full(g.shape, np.nan, np.float32), g)

@@ -120,3 +120,26 @@ def register(app: typer.Typer) -> None:
                           f"{result['runtime_s']['total']:.1f} s", highlight=False, soft_wrap=True)
         else:
             console.print(f"failed: {result['reason']}", highlight=False, soft_wrap=True)
+            hint = None if relight else moved_sun_hint(query, map_path, result, sun if sun is not None else when or None,
+                                                       parse_sun(map_sun, "--map-sun", az_convention))
+            if hint:
+                console.print(hint, highlight=False, soft_wrap=True)
+
+
+MOVED_SUN_DEG = 15.0  # a sun this far from the map's changes the shadows enough to fail a plain match
+
+
+def moved_sun_hint(query: Path, map_path: Path, result: dict, query_sun, map_sun) -> str | None:
+    """For a pose that failed without --relight while the flight's sun is far from the map's (both known
+    from metadata or the options): what the suns were and what to try."""
+    from mbl.localize.inputs import sun_change
+    from mbl.matchers import MOVED_SUN_MATCHER
+
+    change = sun_change(map_path, query, query_sun, map_sun)
+    if change is None or change[2] < MOVED_SUN_DEG:
+        return None
+    (me, ma), (qe, qa), angle = change
+    matcher = "" if result["matcher"] == MOVED_SUN_MATCHER else f" --matcher {MOVED_SUN_MATCHER}"
+    tilt = "" if result.get("tilt_prior_deg") is not None else "; with the vehicle's attitude, add --tilt-prior PITCH,ROLL"
+    return (f"hint: the map's sun (EL {me:.0f}, AZ {ma:.0f}) and the flight's (EL {qe:.0f}, AZ {qa:.0f}) are {angle:.0f} "
+            f"deg apart: try --relight{matcher}{tilt} (docs/relight.md)")
