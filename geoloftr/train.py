@@ -56,7 +56,8 @@ from .losses import loftr_loss
 from .model import build_model
 from .recipe import RUNTIME_FIELDS, TrainConfig, drop_map_images, lr_factor, param_groups
 from .supervision import supervise
-from .triplets import TripletDataset, split_of
+from .triplet_dataset import TripletDataset
+from .triplets import split_of
 from .warp import warp_query_to_window
 
 console = Console(stderr=True)

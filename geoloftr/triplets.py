@@ -4,16 +4,8 @@ Made from a renders folder (`maps/`, `queries/`, as `mars-mbl render dataset` wr
 for every query and every map whose sun offset passes the filter, K windows of the map that overlap
 the query footprint, resized to the training size.
 
-Overlap, as labelled and as filtered on: the fraction of the window's ground area (map x, y) that
-lies inside the query footprint, the polygon traced on the true surface by the query image border
-(border pixels back-projected with the query's true depth and pose). A window inside the footprint
-has overlap 1; training wants every window largely covered, so its cells mostly have a match.
-
-Window scale: the window's ground resolution (metres per triplet pixel) is drawn log-uniformly over
-the query ground resolutions of the altitude range (default 64-200 m, nadir: altitude / fx at the
-triplet size), so every query meets windows both finer and coarser than itself, which is the scale
-change localization sees with its fixed-size windows. It is capped where a window this large could
-not be covered by `min_overlap` of the footprint. The window keeps the triplet's aspect ratio.
+Windows are drawn by `geoloftr.triplet_sampling` (overlap and footprint: `geoloftr.triplet_geometry`)
+from the folder `geoloftr.triplet_renders` reads; `geoloftr.triplet_dataset` reads the triplets back.
 
 On disk: `parts/part-NNNNNN.npz` (up to `per_file` triplets each: arrays `tKKK/<name>`, and the
 query's `query/<id>/<name>` once per file, as one query has a triplet for every window and map) and
@@ -35,244 +27,28 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import math
 import zipfile
 import zlib
-from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
-import torch
 from rich.console import Console
 
 from martian_cli.errors import UserError
 from martian_cli.fileio import Manifest, atomic_path, parse_shard, read_json
-from martian_cli.frames import Grid, PinholeCamera
-from martian_cli.geotiff import check_elevation_raster, read_dtype, read_geotiff, read_grid
-from martian_cli.layout import MAPS, QUERIES, map_files, query_files
+from martian_cli.geotiff import check_elevation_raster, read_grid
 from martian_cli.progress import progress_bar
-from martian_cli.relight import RelightConfig, _covering_window
-from martian_cli.relight import relight as relight_image
-from martian_cli.site import resample_to
+from martian_cli.relight_config import RelightConfig
+from martian_cli.relight_files import _covering_window
 
-from . import warp
-from .preprocess import declared_bits, image_bits, normalize_depth, resize_image, sample_depth, to_uint8
+from .triplet_geometry import parse_sun_offsets, sun_offset
+from .triplet_renders import MapRender, scan_renders
+from .triplet_sampling import TripletQuery, load_triplet_query, sample_windows
 
 FORMAT = "geoloftr-triplets/1"
-MAX_INVALID_DEPTH = 0.10  # windows with more DTM holes are skipped (localization skips them too)
-TRIES_PER_WINDOW = 200
-BORDER_STEP_PX = 8  # spacing of the footprint polygon's vertices along the query border
 QUERY_ARRAYS = ("image0", "depth0")  # stored once per query and part file
 WINDOW_ARRAYS = ("image1", "depth1", "K0", "R_world_from_cam0", "center0", "truth_depth1", "res1", "origin1")
 ARRAY_NAMES = QUERY_ARRAYS + WINDOW_ARRAYS
-
-
-# ------------------------------------------------------------------------------ renders folder
-
-@dataclass
-class QueryRender:
-    id: str
-    image_path: Path
-    depth_path: Path
-    camera: PinholeCamera
-    R_world_from_cam: np.ndarray
-    center_world: np.ndarray
-    sun: tuple[float, float]  # (el, az) degrees, compass azimuth
-
-
-@dataclass
-class MapRender:
-    name: str
-    image_path: Path
-    depth_path: Path
-    truth_depth_path: Path
-    sun: tuple[float, float]
-    z_top: float
-    grid: Grid = field(repr=False)
-    bits: int = 8  # the map image's declared bit depth (preprocess.declared_bits)
-    elevation_path: Path | None = None  # an elevation GeoTIFF (e.g. `mars-mbl sfs`'s) instead of depth_path
-
-
-def map_depth(m: MapRender, window) -> np.ndarray:
-    """Map m's product depth below z_top over `window` (col0, row0, width, height): its render's, or the
-    map's `elevation_path` resampled onto the window."""
-    if m.elevation_path is None:
-        return read_geotiff(m.depth_path, window).data
-    wgrid = m.grid.window(*window)
-    cover = _covering_window(read_grid(m.elevation_path), wgrid.bounds)
-    return m.z_top - resample_to(read_geotiff(m.elevation_path, cover, elevation=True), wgrid)
-
-
-def _sun_of(meta: dict, path: Path) -> tuple[float, float]:
-    """(elevation, compass azimuth) in degrees from the renderer's sun block."""
-    sun = meta.get("sun")
-    try:
-        return float(sun["elevation_deg"]), float(sun["azimuth_deg"])
-    except (TypeError, KeyError, ValueError):
-        raise UserError(f"{path}: no sun block (elevation_deg, azimuth_deg); re-render it with `mars-mbl render`") from None
-
-
-def scan_renders(folder: str | Path) -> tuple[list[QueryRender], list[MapRender]]:
-    """Queries and maps of a renders folder, sorted by id/name; every file they need checked."""
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise UserError(f"{folder}: no such renders folder; make one with `mars-mbl render dataset`")
-    maps = []
-    for js in sorted((folder / MAPS).glob("*.json")):
-        name = js.stem
-        files = map_files(folder, name)
-        paths = [files.image, files.depth, files.truth_depth]
-        missing = [p.name for p in paths if not p.exists()]
-        if missing:
-            raise UserError(f"{js.parent}: map {name} lacks {', '.join(missing)}; re-render it")
-        meta = read_json(js)
-        if "z_top" not in meta:
-            raise UserError(f"{js}: no z_top (height the map depth is measured from); re-render it")
-        grid = read_grid(paths[0])
-        maps.append(MapRender(name, *paths, _sun_of(meta, js), float(meta["z_top"]), grid,
-                              declared_bits(meta, read_dtype(paths[0]))))
-    if not maps:
-        raise UserError(f"{folder}: no maps (maps/<name>.json + .tif); render some with `mars-mbl render dataset`")
-    queries = []
-    for js in sorted((folder / QUERIES).glob("*.json")):
-        qid = js.stem
-        files = query_files(folder, qid)
-        image, depth = files.image, files.depth
-        if not image.exists():
-            raise UserError(f"{js.parent}: query {qid} has no image {image.name}; re-render it")
-        if not depth.exists():
-            raise UserError(f"{js.parent}: query {qid} has no depth {depth.name}; ground truth needs it, re-render it")
-        meta = read_json(js)
-        try:
-            cam = PinholeCamera.from_dict(meta["camera"])
-            R = np.asarray(meta["R_world_from_cam"], dtype=np.float64).reshape(3, 3)
-            C = np.asarray(meta["center_world"], dtype=np.float64).reshape(3)
-        except (KeyError, TypeError, ValueError):
-            raise UserError(f"{js}: needs camera, R_world_from_cam and center_world; re-render it") from None
-        queries.append(QueryRender(qid, image, depth, cam, R, C, _sun_of(meta, js)))
-    if not queries:
-        raise UserError(f"{folder}: no queries (queries/<id>.json + .png); render some with `mars-mbl render dataset`")
-    return queries, maps
-
-
-# ----------------------------------------------------------------------------------- geometry
-
-def sun_offset(query_sun: tuple[float, float], map_sun: tuple[float, float]) -> tuple[float, float]:
-    """Map sun minus query sun: (elevation difference, azimuth difference wrapped to [-180, 180))."""
-    d_el = map_sun[0] - query_sun[0]
-    d_az = (map_sun[1] - query_sun[1] + 180.0) % 360.0 - 180.0
-    return d_el, d_az
-
-
-def parse_sun_offsets(text: str | None) -> tuple[tuple[float, float], tuple[float, float]]:
-    """'ELMIN:ELMAX,AZMIN:AZMAX' (degrees; AZ bounds the absolute azimuth offset) -> ranges."""
-    if text is None or text == "":
-        return (-180.0, 180.0), (0.0, 180.0)
-    try:
-        el, az = text.split(",")
-        el_r = tuple(float(v) for v in el.split(":"))
-        az_r = tuple(float(v) for v in az.split(":"))
-        assert len(el_r) == 2 and len(az_r) == 2
-    except (ValueError, AssertionError):
-        raise UserError(f"--sun-offsets {text!r}: expected ELMIN:ELMAX,AZMIN:AZMAX in degrees, e.g. -10:60,0:90") from None
-    if el_r[0] > el_r[1] or az_r[0] > az_r[1]:
-        raise UserError(f"--sun-offsets {text!r}: each range must be MIN:MAX with MIN <= MAX")
-    return el_r, az_r
-
-
-def _clip_half(poly: np.ndarray, axis: int, bound: float, keep_below: bool) -> np.ndarray:
-    """Sutherland-Hodgman step: keep the part of a polygon on one side of x[axis] = bound."""
-    if len(poly) == 0:
-        return poly
-    nxt = np.roll(poly, -1, axis=0)
-    s_p = bound - poly[:, axis] if keep_below else poly[:, axis] - bound
-    s_q = np.roll(s_p, -1)
-    in_p, in_q = s_p >= 0, s_q >= 0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(in_p != in_q, s_p / (s_p - s_q), 0.0)
-    cross = poly + (nxt - poly) * t[:, None]
-    first = np.where((in_p & in_q)[:, None], nxt, cross)
-    pts = np.stack([first, nxt], axis=1).reshape(-1, 2)
-    keep = np.stack([in_p | in_q, ~in_p & in_q], axis=1).reshape(-1)
-    return pts[keep]
-
-
-def polygon_area(poly: np.ndarray) -> float:
-    if len(poly) < 3:
-        return 0.0
-    x, y = poly[:, 0], poly[:, 1]
-    return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
-
-
-def overlap_fraction(footprint: np.ndarray, rect: tuple[float, float, float, float]) -> float:
-    """Fraction of the rectangle (xmin, ymin, xmax, ymax) inside the footprint polygon (N, 2)."""
-    xmin, ymin, xmax, ymax = rect
-    poly = np.asarray(footprint, dtype=np.float64)
-    for axis, bound, below in ((0, xmin, False), (0, xmax, True), (1, ymin, False), (1, ymax, True)):
-        poly = _clip_half(poly, axis, bound, below)
-    return polygon_area(poly) / ((xmax - xmin) * (ymax - ymin))
-
-
-def scaled_camera(cam: PinholeCamera, width: int, height: int) -> PinholeCamera:
-    """The camera of an image resized to width x height (pixel-centre convention)."""
-    sx, sy = width / cam.width, height / cam.height
-    return PinholeCamera(width, height, cam.fx * sx, cam.fy * sy, (cam.cx + 0.5) * sx - 0.5, (cam.cy + 0.5) * sy - 0.5)
-
-
-def quantize_depth(depth: np.ndarray) -> np.ndarray:
-    """Depth (float32 m) in steps of 1/1024 m: 0.5 mm at most off, far below what the ground truth
-    needs, and the zeroed low bits halve the compressed size."""
-    return (np.round(depth.astype(np.float64) * 1024.0) / 1024.0).astype(np.float32)
-
-
-def footprint_polygon(cam: PinholeCamera, R: np.ndarray, C: np.ndarray, depth: np.ndarray,
-                      step: int = BORDER_STEP_PX) -> np.ndarray:
-    """World x, y (N, 2) of the query image border back-projected on its true depth, in order.
-
-    Border pixels without depth take the median depth: they see nothing to measure against anyway.
-    """
-    w, h = cam.width, cam.height
-    us = np.arange(-0.5, w - 0.5, step, dtype=np.float64)
-    vs = np.arange(-0.5, h - 0.5, step, dtype=np.float64)
-    uv = np.concatenate([  # along the outer pixel edges: the footprint is the ground the image covers
-        np.stack([us, np.full_like(us, -0.5)], 1), np.stack([np.full_like(vs, w - 0.5), vs], 1),
-        np.stack([w - 1 - us, np.full_like(us, h - 0.5)], 1), np.stack([np.full_like(vs, -0.5), h - 1 - vs], 1)])
-    if not np.isfinite(depth).any():
-        raise UserError("a query has no valid depth at all; re-render it")
-    cols = np.clip(np.round(uv[:, 0]), 0, w - 1).astype(int)
-    rows = np.clip(np.round(uv[:, 1]), 0, h - 1).astype(int)
-    d = depth[rows, cols].astype(np.float64)  # the nearest pixel's depth, half a pixel inside
-    d = np.where(np.isfinite(d), d, np.nanmedian(depth))
-    return cam.backproject(R, C, uv, d)[:, :2]
-
-
-# ------------------------------------------------------------------------------------ sampling
-
-@dataclass
-class TripletQuery:
-    render: QueryRender
-    image: np.ndarray  # uint8 at the triplet size
-    depth: np.ndarray  # float32 at the triplet size
-    camera: PinholeCamera  # at the triplet size
-    footprint: np.ndarray  # world x, y polygon
-
-
-def load_triplet_query(q: QueryRender, width: int, height: int) -> TripletQuery:
-    """A rendered query read from its files and resized to the triplet size (image, depth, camera, footprint)."""
-    img = cv2.imread(str(q.image_path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise UserError(f"{q.image_path}: not a readable image; re-render it")
-    with np.load(q.depth_path) as z:
-        depth = z["depth"] if "depth" in z.files else z[z.files[0]]
-    depth = np.asarray(depth, dtype=np.float32)
-    if depth.shape != img.shape[:2] or (q.camera.width, q.camera.height) != (img.shape[1], img.shape[0]):
-        raise UserError(f"{q.depth_path}: depth {depth.shape}, image {img.shape[:2]} and camera "
-                        f"{q.camera.width}x{q.camera.height} disagree; re-render query {q.id}")
-    cam = scaled_camera(q.camera, width, height)
-    depth_t = quantize_depth(sample_depth(depth, width, height))
-    return TripletQuery(q, resize_image(to_uint8(img, image_bits(img)), width, height), depth_t, cam,
-                         footprint_polygon(cam, q.R_world_from_cam, q.center_world, depth_t))
 
 
 def _seed_of(*parts) -> list[int]:
@@ -283,88 +59,6 @@ def split_of(query_id: str, val_fraction: float) -> str:
     """'val' for a stable, seed-independent fraction of queries (all their triplets), else 'train'."""
     h = int(hashlib.sha1(query_id.encode()).hexdigest()[:8], 16) / 2**32
     return "val" if h < val_fraction else "train"
-
-
-def sample_windows(pq: TripletQuery, m: MapRender, k: int, min_overlap: float,
-                   altitude_range: tuple[float, float], rng: np.random.Generator,
-                   relit: bool = False) -> list[dict]:
-    """Up to k windows of map m overlapping the query footprint by >= min_overlap, with arrays;
-    relit: the window image re-shaded from the map's sun to the query's (`window_image`)."""
-    width, height = pq.camera.width, pq.camera.height
-    grid, res = m.grid, m.grid.res
-    fp = pq.footprint
-    fp_area = polygon_area(fp)
-    gsd_lo, gsd_hi = (a / pq.camera.fx for a in altitude_range)
-    # a window larger than footprint/min_overlap can never be covered enough
-    gsd_hi = min(gsd_hi, math.sqrt(fp_area / (min_overlap * width * height)))
-    gsd_lo = min(gsd_lo, gsd_hi)
-    (fx0, fy0), (fx1, fy1) = fp.min(axis=0), fp.max(axis=0)
-    out = []
-    for _ in range(k):
-        for _try in range(TRIES_PER_WINDOW):
-            gsd = math.exp(rng.uniform(math.log(gsd_lo), math.log(gsd_hi)))
-            w_px = max(8, round(width * gsd / res))
-            h_px = max(8, round(w_px * height / width))
-            if w_px > grid.width or h_px > grid.height:
-                continue
-            half_w, half_h = 0.5 * w_px * res, 0.5 * h_px * res
-            cx = rng.uniform(fx0 - half_w, fx1 + half_w)
-            cy = rng.uniform(fy0 - half_h, fy1 + half_h)
-            col0 = round((cx - grid.x0) / res - 0.5 * w_px)
-            row0 = round((grid.y0 - cy) / res - 0.5 * h_px)
-            if col0 < 0 or row0 < 0 or col0 + w_px > grid.width or row0 + h_px > grid.height:
-                continue
-            x0, y0 = grid.x0 + col0 * res, grid.y0 - row0 * res
-            ov = overlap_fraction(fp, (x0, y0 - h_px * res, x0 + w_px * res, y0))
-            if ov < min_overlap:
-                continue
-            window = (col0, row0, w_px, h_px)
-            product = sample_depth(map_depth(m, window), width, height)
-            truth = quantize_depth(sample_depth(read_geotiff(m.truth_depth_path, window).data, width, height))
-            if np.isnan(product).mean() > MAX_INVALID_DEPTH or np.isnan(truth).mean() > MAX_INVALID_DEPTH:
-                continue
-            out.append(_triplet_arrays(pq, m, window, product, truth, relit) | {"overlap": ov})
-            break
-    return out
-
-
-def window_image(m: MapRender, window, relight_to: tuple[float, float] | None = None) -> np.ndarray:
-    """The map's pixels in `window` (col0, row0, width, height); with `relight_to` (EL, AZ degrees),
-    re-shaded from the map's sun to that one from the map's product DTM, as `localize --relight` does
-    at flight time (the relit area carries a margin, as cast shadows and filters reach in from outside)."""
-    if relight_to is None:
-        return read_geotiff(m.image_path, window).data
-    col0, row0, w_px, h_px = window
-    cfg = RelightConfig()
-    pad = math.ceil(cfg.reach_m / m.grid.res)
-    c0, r0 = max(0, col0 - pad), max(0, row0 - pad)
-    c1, r1 = min(m.grid.width, col0 + w_px + pad), min(m.grid.height, row0 + h_px + pad)
-    area = (c0, r0, c1 - c0, r1 - r0)
-    elevation = m.z_top - map_depth(m, area).astype(np.float32)
-    relit, _ = relight_image(read_geotiff(m.image_path, area).data, elevation, m.grid.res, m.sun, relight_to, cfg)
-    return relit[row0 - r0:row0 - r0 + h_px, col0 - c0:col0 - c0 + w_px]
-
-
-def _triplet_arrays(pq: TripletQuery, m: MapRender, window, product: np.ndarray, truth: np.ndarray,
-                    relit: bool = False) -> dict:
-    width, height = pq.camera.width, pq.camera.height
-    col0, row0, w_px, h_px = window
-    grid = m.grid
-    image1 = resize_image(to_uint8(window_image(m, window, pq.render.sun if relit else None), m.bits), width, height)
-    origin = np.array([grid.x0 + col0 * grid.res, grid.y0 - row0 * grid.res, m.z_top])
-    return {
-        "window": window,
-        "image0": pq.image,
-        "image1": image1,
-        "depth1": normalize_depth(product).astype(np.float16),
-        "depth0": pq.depth,
-        "K0": pq.camera.K,
-        "R_world_from_cam0": pq.render.R_world_from_cam,
-        "center0": pq.render.center_world - origin,
-        "truth_depth1": truth,
-        "res1": np.array([w_px * grid.res / width, h_px * grid.res / height]),
-        "origin1": origin,
-    }
 
 
 # -------------------------------------------------------------------------------------- writer
@@ -582,115 +276,3 @@ def _part_problem(out: Path, item) -> str | None:
     if lacking:
         return f"lacks {len(lacking)} of the arrays manifest.json lists (e.g. {min(lacking)})"
     return None
-
-
-# ------------------------------------------------------------------------------------- reading
-
-class TripletDataset(torch.utils.data.Dataset):
-    """Triplets of a folder as dicts of tensors, for training.
-
-    image0, image1: (1, H, W) float32 in [0, 1]; depth1: (1, H, W) float32 I_C with DTM holes as 0;
-    the ground-truth geometry of `geoloftr.warp` (depth0, K0, R_world_from_cam0, center0,
-    truth_depth1, res1) as float32 tensors; `index`: the triplet's index in the folder.
-    split: 'train', 'val' (held-out queries) or 'all'.
-    """
-
-    def __init__(self, folder: str | Path, split: str = "train"):
-        self.folder = Path(folder)
-        if split not in ("train", "val", "all"):
-            raise UserError(f"split {split!r}: expected train, val or all")
-        path = self.folder / "manifest.json"
-        if not path.exists():
-            raise UserError(f"{self.folder}: no manifest.json; make triplets with `mars-mbl make-triplets`")
-        manifest = read_json(path)
-        self.meta = manifest.get("meta", {})
-        self.entries: list[dict] = []  # index, file, slot in file, manifest entry
-        i = 0
-        for key in sorted(manifest.get("items", {})):
-            item = manifest["items"][key]
-            for t, entry in enumerate(item["triplets"]):
-                if split == "all" or entry["split"] == split:
-                    self.entries.append({"index": i, "file": item["file"], "slot": t, **entry})
-                i += 1
-        if not self.entries:
-            raise UserError(f"{self.folder}: no {split} triplets; make more (or lower --val-fraction)")
-
-    def __len__(self) -> int:
-        return len(self.entries)
-
-    def arrays(self, i: int) -> dict[str, np.ndarray]:
-        e = self.entries[i]
-        path = self.folder / e["file"]
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                return ({n: z[f"query/{e['query']}/{n}"] for n in QUERY_ARRAYS}
-                        | {n: z[f"t{e['slot']:03d}/{n}"] for n in WINDOW_ARRAYS})
-        except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile, zlib.error) as err:
-            if isinstance(err, FileNotFoundError):
-                raise UserError(f"{path}: triplet part missing; rerun `mars-mbl make-triplets` with the same "
-                                "options to make it again") from None
-            kind = type(err).__name__ if type(err).__module__ == "builtins" else \
-                f"{type(err).__module__}.{type(err).__name__}"
-            raise UserError(f"{path}: triplet part truncated or damaged ({kind}); delete it and rerun "
-                            "`mars-mbl make-triplets` with the same options to make it again") from None
-
-    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
-        a = self.arrays(i)
-        out = {
-            "image0": torch.from_numpy(a["image0"].astype(np.float32) / 255.0)[None],
-            "image1": torch.from_numpy(a["image1"].astype(np.float32) / 255.0)[None],
-            "depth1": torch.from_numpy(np.nan_to_num(a["depth1"].astype(np.float32), nan=0.0))[None],
-        }
-        for n in warp.GEOMETRY_KEYS:
-            out[n] = torch.from_numpy(np.asarray(a[n], dtype=np.float32))
-        out["index"] = torch.tensor(self.entries[i]["index"])
-        return out
-
-
-# ------------------------------------------------------------------------------------- inspect
-
-def inspect_triplet(folder: str | Path, index: int, out_png: str | Path, n_lines: int = 40) -> dict:
-    """Picture of one triplet: query | window | depth, with ground-truth correspondences drawn."""
-    ds = TripletDataset(folder, split="all")
-    if not 0 <= index < len(ds):
-        raise UserError(f"--index {index}: the folder holds triplets 0..{len(ds) - 1}")
-    a = ds.arrays(index)
-    entry = ds.entries[index]
-    h, w = a["image0"].shape
-    step = 8
-    vv, uu = np.mgrid[step // 2:h:step, step // 2:w:step]
-    uv0 = np.stack([uu.ravel(), vv.ravel()], axis=1).astype(np.float64)
-    uv1, valid = warp.warp_query_to_window(a, uv0)
-    uv1, valid = uv1.numpy(), valid.numpy()
-    rng = np.random.default_rng(index)
-    picks = rng.permutation(np.flatnonzero(valid))[:n_lines]
-    depth = np.nan_to_num(a["depth1"].astype(np.float32), nan=0.0)
-    lo = float(depth[depth > 0].min()) if (depth > 0).any() else 0.0
-    depth_u8 = np.clip((depth - lo) / max(1e-6, 1 - lo) * 255, 0, 255).astype(np.uint8)
-    zoom = max(1, 480 // w)  # small triplets are drawn larger so the lines can be followed
-    panels = [cv2.cvtColor(a["image0"], cv2.COLOR_GRAY2BGR), cv2.cvtColor(a["image1"], cv2.COLOR_GRAY2BGR),
-              cv2.applyColorMap(depth_u8, cv2.COLORMAP_VIRIDIS)]
-    canvas = cv2.resize(np.concatenate(panels, axis=1), (3 * w * zoom, h * zoom), interpolation=cv2.INTER_NEAREST)
-
-    def px(uv, panel):  # pixel-centre coordinates -> canvas point
-        return (int(round((uv[0] + 0.5 + panel * w) * zoom - 0.5)), int(round((uv[1] + 0.5) * zoom - 0.5)))
-
-    hues = cv2.applyColorMap(np.arange(0, 256, dtype=np.uint8)[:, None], cv2.COLORMAP_HSV)[:, 0]
-    for n, k in enumerate(picks):
-        col = tuple(int(x) for x in hues[n * 255 // max(1, len(picks))])
-        p0, p1, p2 = px(uv0[k], 0), px(uv1[k], 1), px(uv1[k], 2)
-        cv2.line(canvas, p0, p1, col, 1, cv2.LINE_AA)
-        for p in (p0, p1, p2):
-            cv2.circle(canvas, p, 3, col, 1, cv2.LINE_AA)
-    label = (f"#{index} {entry['query']} | {entry['map']} | sun offset el {entry['sun_offset']['el']:+.0f} "
-             f"az {entry['sun_offset']['az']:+.0f} | overlap {entry['overlap']:.2f} | window {entry['window']}")
-    header = np.zeros((22, canvas.shape[1], 3), np.uint8)
-    cv2.putText(header, label, (6, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
-    canvas = np.concatenate([header, canvas], axis=0)
-    ok, png = cv2.imencode(".png", canvas)
-    if not ok:
-        raise RuntimeError("PNG encoding failed")
-    with atomic_path(out_png) as tmp:
-        tmp.write_bytes(png.tobytes())
-    return {"out": str(out_png), "index": index, "matches_drawn": int(len(picks)),
-            "valid_fraction": float(valid.mean()), **{k: entry[k] for k in ("query", "map", "overlap")}}

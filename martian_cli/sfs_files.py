@@ -33,7 +33,8 @@ from .fileio import (
 )
 from .geotiff import check_elevation_raster, read_geotiff, read_grid, write_geotiff
 from .layout import sidecar_of
-from .relight import _covering_window, map_sun_from_metadata
+from .map_sun import map_sun_from_metadata
+from .relight_files import _covering_window
 from .sfs import SfsConfig, TileResult, solve_tile
 from .site import resample_to
 from .sun import check_sun

@@ -22,7 +22,7 @@ from typer.testing import CliRunner
 from martian_cli.fileio import write_json
 from martian_cli.frames import MARTIAN_CAMERA, rotation_from_ypr
 from martian_cli.geotiff import Raster, read_grid
-from martian_cli.relight import RelightConfig
+from martian_cli.relight_config import RelightConfig
 from martian_cli.shading import shade
 from martian_cli.site import sample_bilinear
 from martian_cli.sun import sun_for

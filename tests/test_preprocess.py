@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from test_triplets import BASE, run_cli, write_fake_renders
 
-from geoloftr import triplets as tp
 from geoloftr.preprocess import declared_bits, image_bits, normalize_depth, sample_depth, to_uint8
+from geoloftr.triplet_dataset import TripletDataset
 from martian_cli.fileio import read_json, write_json
 from martian_cli.geotiff import read_geotiff, read_grid, write_geotiff
 from mbl.geometry import open_elevation
@@ -79,7 +79,7 @@ def fake_triplets(request, tmp_path_factory):
 
 def test_a_stored_triplet_is_what_localize_feeds_the_matcher(fake_triplets):
     renders, folder = fake_triplets
-    ds = tp.TripletDataset(folder, split="all")
+    ds = TripletDataset(folder, split="all")
     width, height = ds.meta["size"]
     cfg = LocalizeConfig(resize_long_side=width)
     checked = 0

@@ -11,10 +11,13 @@ import pytest
 from typer.testing import CliRunner
 
 import martian_cli.relight as relight_mod
+import martian_cli.relight_files as relight_files_mod
 from martian_cli.errors import UserError
 from martian_cli.frames import Grid, MarsCRS
 from martian_cli.geotiff import read_geotiff, write_geotiff
-from martian_cli.relight import NAIVE, STEPS, RelightConfig, map_sun_from_metadata, relight
+from martian_cli.map_sun import map_sun_from_metadata
+from martian_cli.relight import relight
+from martian_cli.relight_config import NAIVE, STEPS, RelightConfig
 from martian_cli.shading import cast_shadows, hillshade, shade
 from martian_cli.site import resample_to
 from martian_cli.synth import BAKE_SKY, ORTHO_DN_PER_ALBEDO, synth_site
@@ -335,7 +338,7 @@ def test_cli_refuses_an_output_that_is_an_input_or_its_sidecar(files, target, co
 def test_cli_unwritable_out_fails_before_the_work(files, monkeypatch, case):
     (files / "afile").write_text("x")
     out = files if case == "out is a folder" else files / "afile" / "relit.tif"
-    monkeypatch.setattr(relight_mod, "relight", lambda *a, **k: pytest.fail("the work started before the check"))
+    monkeypatch.setattr(relight_files_mod, "relight", lambda *a, **k: pytest.fail("the work started before the check"))
     code, text = run([files / "map.tif", "--dtm", files / "dtm.tif", "--map-sun", "20,45", "--query-sun", "40,225",
                       "--out", out if case != "out is a folder" else files / "sub.tif", *(
                           ["--confidence", files] if case == "out is a folder" else [])])

@@ -28,7 +28,8 @@ from geoloftr.config import get_config
 from geoloftr.model import build_model, coarse_cell_pixels
 from geoloftr.recipe import TrainConfig, drop_map_images, lr_factor, param_groups
 from geoloftr.train import evaluate, train
-from geoloftr.triplets import TripletDataset, make_triplets, split_of
+from geoloftr.triplet_dataset import TripletDataset
+from geoloftr.triplets import make_triplets, split_of
 from geoloftr.warp import warp_query_to_window
 from martian_cli.errors import UserError
 from martian_cli.fileio import write_json

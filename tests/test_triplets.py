@@ -20,6 +20,8 @@ from typer.testing import CliRunner
 from geoloftr import triplets as tp
 from geoloftr import warp
 from geoloftr.supervision import coarse_matches
+from geoloftr.triplet_dataset import TripletDataset
+from geoloftr.triplet_geometry import overlap_fraction, sun_offset
 from martian_cli.errors import UserError
 from martian_cli.fileio import write_json
 from martian_cli.frames import Grid, MarsCRS, PinholeCamera, rotation_from_ypr
@@ -104,7 +106,7 @@ def made(renders, tmp_path_factory):
 
 
 def all_arrays(folder):
-    ds = tp.TripletDataset(folder, split="all")
+    ds = TripletDataset(folder, split="all")
     return ds, [ds.arrays(i) for i in range(len(ds))]
 
 
@@ -215,7 +217,7 @@ def patch_ncc(a, rng, n=200, half=4):
 
 
 def test_dataset_batches_feed_coarse_supervision(made):
-    train, val = tp.TripletDataset(made, "train"), tp.TripletDataset(made, "val")
+    train, val = TripletDataset(made, "train"), TripletDataset(made, "val")
     assert len(train) + len(val) == len(QUERIES) * len(MAPS) * 3 and len(val) > 0
     assert not {e["query"] for e in train.entries} & {e["query"] for e in val.entries}
     batch = next(iter(torch.utils.data.DataLoader(train, batch_size=3)))
@@ -249,27 +251,27 @@ def test_resume_skips_done_parts_and_refuses_other_settings(renders, tmp_path):
     res = run_cli("--renders", renders, "--out", out, *BASE)
     assert res.exit_code == 0 and "wrote 9 triplets" in res.output  # only the other half
     assert all((out / "parts" / n).stat().st_mtime_ns == t for n, t in first.items())
-    assert len(tp.TripletDataset(out, "all")) == 18
+    assert len(TripletDataset(out, "all")) == 18
     res = run_cli("--renders", renders, "--out", out, *BASE, "--seed", "5")
     assert res.exit_code == 2 and "other settings" in res.output
 
 
 def test_sun_offset_filter_and_wrap(renders, tmp_path):
-    assert tp.sun_offset((40.0, 10.0), (30.0, 350.0)) == (-10.0, -20.0)
-    assert tp.sun_offset((40.0, 350.0), (40.0, 10.0)) == (0.0, 20.0)
+    assert sun_offset((40.0, 10.0), (30.0, 350.0)) == (-10.0, -20.0)
+    assert sun_offset((40.0, 350.0), (40.0, 10.0)) == (0.0, 20.0)
     out = tmp_path / "t"
     res = run_cli("--renders", renders, "--out", out, *BASE, "--sun-offsets", "10:30,45:180")
     assert res.exit_code == 0, res.output
-    assert {e["map"] for e in tp.TripletDataset(out, "all").entries} == {"m_el60_az90"}
+    assert {e["map"] for e in TripletDataset(out, "all").entries} == {"m_el60_az90"}
 
 
 def test_overlap_of_polygons():
     square = np.array([[0, 0], [10, 0], [10, 10], [0, 10]], float)
-    assert tp.overlap_fraction(square, (5, 5, 15, 15)) == pytest.approx(0.25)
-    assert tp.overlap_fraction(square, (2, 2, 4, 4)) == pytest.approx(1.0)
-    assert tp.overlap_fraction(square, (20, 20, 30, 30)) == 0.0
+    assert overlap_fraction(square, (5, 5, 15, 15)) == pytest.approx(0.25)
+    assert overlap_fraction(square, (2, 2, 4, 4)) == pytest.approx(1.0)
+    assert overlap_fraction(square, (20, 20, 30, 30)) == 0.0
     tri = np.array([[0, 0], [10, 0], [0, 10]], float)
-    assert tp.overlap_fraction(tri, (0, 0, 10, 10)) == pytest.approx(0.5)
+    assert overlap_fraction(tri, (0, 0, 10, 10)) == pytest.approx(0.5)
 
 
 def test_inspect_draws_the_triplet(made, tmp_path):
@@ -398,7 +400,7 @@ def test_several_sites_pair_only_within_a_site_and_spread_over_sun_changes(tmp_p
     out = tmp_path / "both"
     res = run_cli("--renders", a, "--renders", b, "--out", out, *BASE, "--maps-per-query", "1")
     assert res.exit_code == 0, res.output
-    entries = tp.TripletDataset(out, "all").entries
+    entries = TripletDataset(out, "all").entries
     assert {e["query"].split("/")[0] for e in entries} == {"siteA", "siteB"}
     for e in entries:
         assert e["query"].split("/")[0] == e["map"].split("/")[0]
@@ -483,7 +485,7 @@ def test_reading_a_damaged_part_is_one_line_naming_it(made, tmp_path, how):
     out = tmp_path / "t"
     shutil.copytree(made, out)
     _damage_part(out / "parts" / "part-000000.npz", how)
-    ds = tp.TripletDataset(out, "all")
+    ds = TripletDataset(out, "all")
     slot = 1 if how == "lacks-arrays" else 0
     with pytest.raises(UserError, match="part-000000.npz") as err:
         ds[slot]

@@ -26,7 +26,7 @@ def precision_by_sharpness(checkpoint: Path, triplets: Path, split: str, ks: lis
     pair scored as `bench sun-val` scores it."""
     from geoloftr.checkpoints import read_checkpoint
     from geoloftr.train import spread
-    from geoloftr.triplets import TripletDataset
+    from geoloftr.triplet_dataset import TripletDataset
     from mbl.matchers import make_matcher
 
     from .sunval import score_pair

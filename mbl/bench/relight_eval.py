@@ -11,7 +11,7 @@ scale. Each variant relights the map and is compared with the target:
   sift       OpenCV SIFT + ratio test (0.8) + RANSAC homography between relit map and target, on
              256 x 256 px windows: success when >= 12 inliers and the homography keeps the window's
              corners within 3 px of the truth (the identity)
-Variants: the unrelit map, the method's steps in order (martian_cli.relight.STEPS, each adding one),
+Variants: the unrelit map, the method's steps in order (martian_cli.relight_config.STEPS, each adding one),
 the default configuration (fields on the 0.5 m work grid), and two references: the naive ratio with the
 TRUE surface as DTM (the ceiling: exact up to 8-bit rounding) and, on a site whose render surface is its
 DTM, naive vs robust (the issue's >0.95 check). Also times the default configuration on a 4000 x 4000 map.
@@ -35,7 +35,8 @@ import numpy as np
 from martian_cli.fileio import read_json, write_json
 from martian_cli.filters import fill_nearest
 from martian_cli.layout import SITE_JSON
-from martian_cli.relight import NAIVE, STEPS, RelightConfig, relight
+from martian_cli.relight import relight
+from martian_cli.relight_config import NAIVE, STEPS, RelightConfig
 from martian_cli.shading import cast_shadows, hillshade, shade
 from martian_cli.site import load_site, resample_to
 from martian_cli.synth import BAKE_SKY, ORTHO_DN_PER_ALBEDO, synth_site

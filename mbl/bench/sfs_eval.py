@@ -58,7 +58,8 @@ def metrics(z: np.ndarray, truth: np.ndarray, ok: np.ndarray, res: float) -> dic
 def relit_agreement(map_img: np.ndarray, z: np.ndarray, res: float, map_sun, target: np.ndarray, target_sun,
                     crop_px: int = 1024) -> dict:
     """The map relit from `z` to `target_sun` against `target` (the render under that sun), on a central crop."""
-    from martian_cli.relight import RelightConfig, relight
+    from martian_cli.relight import relight
+    from martian_cli.relight_config import RelightConfig
 
     h, w = map_img.shape
     r0, c0 = max(0, (h - crop_px) // 2), max(0, (w - crop_px) // 2)

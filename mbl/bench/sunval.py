@@ -36,7 +36,7 @@ from .plots import _save, display_name, line_style
 
 
 def _dataset(folder: str | os.PathLike):
-    from geoloftr.triplets import TripletDataset
+    from geoloftr.triplet_dataset import TripletDataset
 
     ds = TripletDataset(folder, split="all")
     if not all("query_sun" in e and "map_sun" in e for e in ds.entries):

@@ -24,7 +24,7 @@ def run_val(checkpoints: dict[str, str], triplets: dict[str, str], out: str | os
     writes OUT/val.json and OUT/val.md, returns the JSON."""
     from geoloftr.checkpoints import load_model
     from geoloftr.train import evaluate, spread
-    from geoloftr.triplets import TripletDataset
+    from geoloftr.triplet_dataset import TripletDataset
 
     if not checkpoints or not triplets:
         raise UserError("name at least one --weights NAME=CKPT and one --triplets NAME=FOLDER")

@@ -48,7 +48,8 @@ def register(app: typer.Typer) -> None:
                                                            "product depth; once per --renders folder, in order."),
     ):
         """Make training triplets from rendered maps and queries, or draw one with --inspect."""
-        from geoloftr.triplets import inspect_triplet, make_triplets  # torch loads only when used
+        from geoloftr.triplet_dataset import inspect_triplet  # torch loads only when used
+        from geoloftr.triplets import make_triplets
 
         if inspect is not None and renders:
             raise UserError("give either --renders (make triplets) or --inspect (draw one), not both")

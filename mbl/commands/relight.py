@@ -7,7 +7,8 @@ from pathlib import Path
 
 import typer
 
-from martian_cli.relight import NAIVE, RelightConfig, relight_geotiff
+from martian_cli.relight_config import NAIVE, RelightConfig
+from martian_cli.relight_files import relight_geotiff
 
 from .common import az_convention_help, console, out, parse_sun, user_errors
 

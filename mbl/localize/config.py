@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from martian_cli.errors import UserError
-from martian_cli.relight import RelightConfig
+from martian_cli.relight_config import RelightConfig
 
 from ..acceptance import ACCEPT_LEVELS, Plausibility
 

@@ -17,7 +17,8 @@ from martian_cli.fileio import check_outputs, check_writable, read_json, read_us
 from martian_cli.frames import Grid, PinholeCamera, camera_from_dict
 from martian_cli.geotiff import read_grid
 from martian_cli.layout import SITE_JSON, MapFiles, sidecar_of
-from martian_cli.relight import RelightConfig, map_sun_from_metadata
+from martian_cli.map_sun import map_sun_from_metadata
+from martian_cli.relight_config import RelightConfig
 from martian_cli.sun import check_sun, daytime_sun
 
 from .config import LocalizeConfig

@@ -1,0 +1,71 @@
+"""A map's acquisition sun from its metadata: the render JSON beside it, a synthetic site's `site.json`
+(baked shading), or a PDS3 label (HiRISE)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from .fileio import read_json
+from .layout import SITE_FILES, SITE_JSON, sidecar_of
+from .sun import check_sun
+
+
+def map_sun_from_metadata(path: str | os.PathLike) -> tuple[float, float] | None:
+    """The acquisition sun (elevation, compass azimuth) of a map, or None where nothing records it.
+
+    Looks, in order, at: the render JSON beside a map (`<map>.json`, "sun": {"elevation_deg",
+    "azimuth_deg"}, compass azimuth, as martian_cli.render writes it); the `site.json` beside a
+    synthetic site's `ortho.tif` with baked shading (provenance.products.ortho.baked_sun); a PDS3
+    label (`path` itself if it is an .LBL/.IMG, else the .LBL beside it) with INCIDENCE_ANGLE and
+    SUB_SOLAR_AZIMUTH. PDS defines SUB_SOLAR_AZIMUTH as clockwise from the image's 3 o'clock direction
+    (towards the right edge), like NORTH_AZIMUTH, so compass = SUB_SOLAR_AZIMUTH - NORTH_AZIMUTH, with
+    NORTH_AZIMUTH = 270 (north up, as on map-projected orthos) when absent; elevation = 90 - incidence.
+    """
+    path = Path(path)
+    side = sidecar_of(path)
+    if side.exists() and side != path:
+        sun = _json_sun(read_json(side), side)
+        if sun is not None:
+            return sun
+    site_json = path.parent / SITE_JSON
+    if path.name == SITE_FILES["ortho"][0] and site_json.exists():
+        products = read_json(site_json).get("provenance", {}).get("products", {})
+        baked = (products.get("ortho") or {}).get("baked_sun")
+        if baked:
+            return check_sun((baked["elevation_deg"], baked["azimuth_deg"]), f"{site_json} baked_sun")
+    labels = [path] if path.suffix.lower() in (".lbl", ".img") else [path.with_suffix(".LBL"), path.with_suffix(".lbl")]
+    for label in labels:
+        if label.exists():
+            return _label_sun(label)
+    return None
+
+
+def _json_sun(meta, where) -> tuple[float, float] | None:
+    sun = meta.get("sun") if isinstance(meta, dict) else None
+    if not isinstance(sun, dict) or "elevation_deg" not in sun or "azimuth_deg" not in sun:
+        return None
+    return check_sun((sun["elevation_deg"], sun["azimuth_deg"]), f"{where} sun")
+
+
+def _label_sun(label_path: Path) -> tuple[float, float] | None:
+    from .hirise import read_pds3_label  # only for HiRISE products
+
+    label = read_pds3_label(label_path)
+    inc, ssa, north = (_find_keyword(label, k) for k in ("INCIDENCE_ANGLE", "SUB_SOLAR_AZIMUTH", "NORTH_AZIMUTH"))
+    if inc is None or ssa is None:
+        return None
+    north = 270.0 if north is None else north
+    return check_sun((90.0 - inc, ssa - north), f"{label_path} INCIDENCE_ANGLE/SUB_SOLAR_AZIMUTH")
+
+
+def _find_keyword(obj, key: str) -> float | None:
+    """A numeric keyword anywhere in a PDS3 label (HiRISE nests viewing geometry in a GROUP)."""
+    v = obj.get(key)
+    if isinstance(v, int | float):
+        return float(v)
+    for child in obj.children:
+        found = _find_keyword(child, key)
+        if found is not None:
+            return found
+    return None

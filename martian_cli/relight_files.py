@@ -1,0 +1,102 @@
+"""Relighting on files (`mars-mbl relight`): a map GeoTIFF relit with a DTM GeoTIFF (same CRS, covering
+it) to a sun given or computed by Mars24, the map's sun given or read from its metadata, both results
+written as GeoTIFFs; and the DTM window that covers a map."""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from pathlib import Path
+
+from .errors import UserError
+from .fileio import check_outputs, check_writable
+from .geotiff import check_elevation_raster, read_geotiff, read_grid, write_geotiff
+from .layout import sidecar_of
+from .map_sun import map_sun_from_metadata
+from .relight import relight
+from .relight_config import RelightConfig
+from .site import resample_to
+from .sun import check_sun, daytime_sun
+
+
+def relight_geotiff(map_path: str | os.PathLike, dtm_path: str | os.PathLike, out_path: str | os.PathLike,
+                    map_sun=None, target_sun=None, utc: str | None = None, date: str | None = None,
+                    lmst: str | None = None, lat: float | None = None, lon: float | None = None,
+                    confidence_path: str | os.PathLike | None = None,
+                    config: RelightConfig = RelightConfig()) -> dict:
+    """Relight a map GeoTIFF with a DTM GeoTIFF (same CRS, covering it) and write both results.
+
+    The map's sun is `map_sun` (EL, AZ) or read by `map_sun_from_metadata`; the target's is
+    `target_sun`, or Mars24 at `utc` / `date` + `lmst` at `lat`, `lon` (default: the map's centre from
+    its georeferencing). Writes the relit map (the map's dtype, grid and CRS) to `out_path` and the
+    confidence (float32 0..1) to `confidence_path` (default `<out>_confidence.tif`); everything is
+    checked before anything is written. Returns a summary (suns, paths, grid, seconds).
+    """
+    t0 = time.perf_counter()
+    config.validate()
+    map_path, dtm_path, out_path = Path(map_path), Path(dtm_path), Path(out_path)
+    if out_path.suffix.lower() not in (".tif", ".tiff"):
+        raise UserError(f"--out {out_path}: give a .tif path for the relit GeoTIFF")
+    conf_path = Path(confidence_path) if confidence_path else out_path.with_name(out_path.stem + "_confidence.tif")
+    if conf_path.resolve() == out_path.resolve():
+        raise UserError(f"the confidence raster would overwrite the relit map at {out_path}; give another path")
+    check_outputs({"--out": out_path, "--confidence": conf_path}, [map_path, dtm_path])
+    check_writable(out_path, "--out")
+    check_writable(conf_path, "--confidence")
+    grid = read_grid(map_path)
+    dtm_grid = read_grid(dtm_path)
+    check_elevation_raster(dtm_path)
+    if not dtm_grid.crs.same_as(grid.crs):
+        raise UserError(f"{dtm_path} is in another CRS ({dtm_grid.crs.to_dict()}) than the map "
+                        f"({grid.crs.to_dict()}); reproject the DTM onto the map's CRS first")
+    window = _covering_window(dtm_grid, grid.bounds)
+    if window is None:
+        xmin, ymin, xmax, ymax = grid.bounds
+        dx0, dy0, dx1, dy1 = dtm_grid.bounds
+        raise UserError(f"{dtm_path} (x {dx0:.1f}..{dx1:.1f}, y {dy0:.1f}..{dy1:.1f} m) does not cover the map "
+                        f"(x {xmin:.1f}..{xmax:.1f}, y {ymin:.1f}..{ymax:.1f} m); give a DTM of the whole map area")
+
+    if map_sun is None:
+        map_sun = map_sun_from_metadata(map_path)
+        if map_sun is None:
+            raise UserError(f"{map_path}: no acquisition sun in its metadata (no {sidecar_of(map_path).name} "
+                            "with a sun, no site.json baked_sun, no PDS3 label); give --map-sun EL,AZ")
+    map_sun = check_sun(map_sun, "map sun")
+    timed = utc is not None or date is not None or lmst is not None
+    if target_sun is not None and timed:
+        raise UserError("give the flight's sun either as --query-sun EL,AZ or as a time (--utc, or --date with "
+                        "--lmst), not both")
+    when = None
+    if target_sun is None:
+        if not timed:
+            raise UserError("give the flight's sun as --query-sun EL,AZ, or as --utc, or as --date with --lmst")
+        if lat is None or lon is None:
+            lat, lon = (float(v) for v in grid.crs.to_latlon(*grid.center))
+        sun = daytime_sun(lat, lon, utc=utc, date=date, lmst=lmst, where=f", {lat:.3f} N {lon:.3f} E")
+        target_sun = sun.el_az
+        when = {"utc": sun.when["utc"], "lmst": sun.when["lmst"], "lat_deg": lat, "lon_east_deg": lon}
+    target_sun = check_sun(target_sun, "query sun")
+
+    image = read_geotiff(map_path)
+    dtm = resample_to(read_geotiff(dtm_path, window, elevation=True), grid)
+    relit, conf = relight(image.data, dtm, grid.res, map_sun, target_sun, config)
+    write_geotiff(out_path, relit, grid)
+    write_geotiff(conf_path, conf, grid)
+    return {"map": str(map_path), "dtm": str(dtm_path), "out": str(out_path), "confidence": str(conf_path),
+            "map_sun": list(map_sun), "target_sun": list(target_sun), "when": when,
+            "size_px": [grid.width, grid.height], "res_m": grid.res,
+            "confident_fraction": float((conf > 0.5).mean()), "seconds": time.perf_counter() - t0}
+
+
+def _covering_window(dtm_grid, bounds) -> tuple[int, int, int, int] | None:
+    """The DTM pixel window (col0, row0, w, h) whose centres cover `bounds` for bilinear sampling, or None."""
+    xmin, ymin, xmax, ymax = bounds
+    c0, r0 = dtm_grid.world_to_pixel(xmin, ymax)
+    c1, r1 = dtm_grid.world_to_pixel(xmax, ymin)
+    tol = 0.5 + 1e-6  # a map edge half a DTM post outside the outer centres still samples (edge replication)
+    if c0 < -tol or r0 < -tol or c1 > dtm_grid.width - 1 + tol or r1 > dtm_grid.height - 1 + tol:
+        return None
+    a, b = max(0, math.floor(c0) - 1), max(0, math.floor(r0) - 1)
+    c, d = min(dtm_grid.width, math.ceil(c1) + 2), min(dtm_grid.height, math.ceil(r1) + 2)
+    return a, b, c - a, d - b
