@@ -132,6 +132,11 @@ def checkpoint_map_input(ckpt: dict) -> str:
     return (ckpt.get("extra") or {}).get("map_input", "plain")
 
 
+def checkpoint_depth_input(ckpt: dict) -> str:
+    """The depth I_C our checkpoint was trained on (`train --depth-input`; files without it: product)."""
+    return (ckpt.get("extra") or {}).get("depth_input", "product")
+
+
 def read_checkpoint(path: str | os.PathLike) -> dict:
     """Our checkpoint as a dict (for 'extra', e.g. optimizer state when resuming)."""
     ckpt = _torch_load(path)

@@ -13,6 +13,7 @@ from martian_cli.errors import UserError
 
 from .checkpoints import GEO_PREFIXES
 from .config import get_config
+from .triplet_dataset import DEPTH_INPUTS
 
 # The public outdoor LoFTR decays by 0.5 at epochs 8, 12, 16, 20, 24 of 30: the same fractions of the run.
 STEP_MILESTONES = (8 / 30, 12 / 30, 16 / 30, 20 / 30, 24 / 30)
@@ -38,6 +39,9 @@ class TrainConfig:
     # gated mergers of a Geo-LoFTR made from a LoFTR otherwise stay closed where cells are matched, as
     # the image already explains the training loss; a blank map image forces matching through depth
     map_image_dropout: float = 0.0
+    # Geo-LoFTR's depth I_C (geoloftr.triplet_dataset.DEPTH_INPUTS): the product DTM's, or the true
+    # surface's, an oracle that measures what a DTM resolving every rock would buy (never for flight)
+    depth_input: str = "product"
     # peak rate of the mergers' scalar gates (None: the depth branch's): a gate that starts closed must
     # travel O(1), and Adam moves it about its rate per step
     gate_lr: float | None = None
@@ -74,6 +78,10 @@ class TrainConfig:
             raise UserError(f"--gate-lr {self.gate_lr}: must be a positive number")
         if not 0.0 <= self.map_image_dropout < 1.0:
             raise UserError(f"--map-image-dropout {self.map_image_dropout}: must lie in [0, 1)")
+        if self.depth_input not in DEPTH_INPUTS:
+            raise UserError(f"--depth-input {self.depth_input!r}: choose one of {', '.join(DEPTH_INPUTS)}")
+        if self.depth_input != "product" and self.model != "geoloftr":
+            raise UserError("--depth-input needs --model geoloftr: LoFTR sees no depth")
         if self.map_image_dropout and self.model != "geoloftr":
             raise UserError("--map-image-dropout needs --model geoloftr: LoFTR has no depth to match through")
         if self.weight_decay < 0 or self.clip <= 0:

@@ -96,7 +96,7 @@ def _setup_distributed() -> _Dist:
 
 def _datasets(cfg: TrainConfig) -> tuple[TripletDataset, list[int], list[int]]:
     """All triplets, and the train / validation indices: split by query, so no query is in both."""
-    ds = TripletDataset(cfg.triplets, split="all")
+    ds = TripletDataset(cfg.triplets, split="all", depth_input=cfg.depth_input)
     if cfg.val_fraction is None:
         is_val = [e["split"] == "val" for e in ds.entries]
     else:
@@ -348,7 +348,7 @@ def _run(cfg: TrainConfig, ckpt: dict | None, out: Path, d: _Dist, train_set, va
     def model_extra(metrics: dict) -> dict:
         # the size it trained at: localize resizes to it (the scale the model knows)
         return {"metrics": metrics, "step": step, "input_size": list(train_set.dataset.meta.get("size", [])),
-                "map_input": map_input_of(train_set.dataset.meta)}
+                "map_input": map_input_of(train_set.dataset.meta), "depth_input": cfg.depth_input}
 
     def save(path: Path, with_state: bool, metrics: dict) -> None:
         rng = [_rng_state(d.device)]

@@ -15,9 +15,22 @@ from martian_cli.errors import UserError
 from martian_cli.fileio import atomic_path, read_json
 
 from . import warp
+from .preprocess import normalize_depth
 from .triplets import QUERY_ARRAYS, WINDOW_ARRAYS
 
-# ------------------------------------------------------------------------------------- reading
+# I_C of a stored window: the product DTM's depth (what a flight has), or the renderer's true surface
+# (an oracle, `train --depth-input truth`: what a DTM that resolved every rock would give; never for flight)
+DEPTH_INPUTS = ("product", "truth")
+
+
+def depth_input_of(arrays: dict[str, np.ndarray], depth_input: str = "product") -> np.ndarray:
+    """I_C of a stored triplet's window as float32, DTM holes as 0, normalised as `depth1` is."""
+    if depth_input == "truth":
+        return normalize_depth(arrays["truth_depth1"])
+    if depth_input != "product":
+        raise UserError(f"depth input {depth_input!r}: choose one of {', '.join(DEPTH_INPUTS)}")
+    return np.nan_to_num(arrays["depth1"].astype(np.float32), nan=0.0)
+
 
 class TripletDataset(torch.utils.data.Dataset):
     """Triplets of a folder as dicts of tensors, for training.
@@ -25,13 +38,16 @@ class TripletDataset(torch.utils.data.Dataset):
     image0, image1: (1, H, W) float32 in [0, 1]; depth1: (1, H, W) float32 I_C with DTM holes as 0;
     the ground-truth geometry of `geoloftr.warp` (depth0, K0, R_world_from_cam0, center0,
     truth_depth1, res1) as float32 tensors; `index`: the triplet's index in the folder.
-    split: 'train', 'val' (held-out queries) or 'all'.
+    split: 'train', 'val' (held-out queries) or 'all'; depth_input: see `depth_input_of`.
     """
 
-    def __init__(self, folder: str | Path, split: str = "train"):
+    def __init__(self, folder: str | Path, split: str = "train", depth_input: str = "product"):
         self.folder = Path(folder)
+        self.depth_input = depth_input
         if split not in ("train", "val", "all"):
             raise UserError(f"split {split!r}: expected train, val or all")
+        if depth_input not in DEPTH_INPUTS:
+            raise UserError(f"depth input {depth_input!r}: choose one of {', '.join(DEPTH_INPUTS)}")
         path = self.folder / "manifest.json"
         if not path.exists():
             raise UserError(f"{self.folder}: no manifest.json; make triplets with `mars-mbl make-triplets`")
@@ -72,15 +88,13 @@ class TripletDataset(torch.utils.data.Dataset):
         out = {
             "image0": torch.from_numpy(a["image0"].astype(np.float32) / 255.0)[None],
             "image1": torch.from_numpy(a["image1"].astype(np.float32) / 255.0)[None],
-            "depth1": torch.from_numpy(np.nan_to_num(a["depth1"].astype(np.float32), nan=0.0))[None],
+            "depth1": torch.from_numpy(depth_input_of(a, self.depth_input))[None],
         }
         for n in warp.GEOMETRY_KEYS:
             out[n] = torch.from_numpy(np.asarray(a[n], dtype=np.float32))
         out["index"] = torch.tensor(self.entries[i]["index"])
         return out
 
-
-# ------------------------------------------------------------------------------------- inspect
 
 def inspect_triplet(folder: str | Path, index: int, out_png: str | Path, n_lines: int = 40) -> dict:
     """Picture of one triplet: query | window | depth, with ground-truth correspondences drawn."""

@@ -165,6 +165,25 @@ def test_relit_map_windows_take_the_weights_trained_on_them(tmp_path, monkeypatc
     assert make_matcher("geoloftr", weights=str(plain), relit=True).weights == str(plain)  # a user's choice wins
 
 
+def test_a_matcher_knows_the_depth_its_weights_were_trained_on(tmp_path):
+    """`train --depth-input truth` weights say so (sun-val then feeds them the true surface); ours
+    without the marker, and public releases, are product-DTM weights."""
+    from geoloftr.checkpoints import load_model, save_checkpoint
+    from mbl.bench.sunval import score_pair
+
+    plain, oracle = tmp_path / "a.pt", tmp_path / "b.pt"
+    tiny_checkpoint(plain, "geoloftr")
+    save_checkpoint(oracle, load_model(plain), "tiny", {"depth_input": "truth"})
+    assert make_matcher("geoloftr", weights=str(plain)).depth_input == "product"
+    m = make_matcher("geoloftr", weights=str(oracle))
+    assert m.depth_input == "truth" and make_matcher("sift").depth_input == "product"
+    seen = []
+    m.match = lambda q, w, depth: seen.append(depth) or Matches.empty()
+    score_pair(m, {"image0": np.zeros((8, 8), np.uint8), "image1": np.zeros((8, 8), np.uint8),
+                   "depth1": np.full((8, 8), 0.5, np.float16), "truth_depth1": np.full((8, 8), 4.0, np.float32)})
+    np.testing.assert_array_equal(seen[0], np.ones((8, 8)))  # the true surface, normalised
+
+
 def test_learned_weights_errors(tmp_path):
     with pytest.raises(UserError, match="does not exist"):
         make_matcher("loftr", weights=str(tmp_path / "missing.pt"))

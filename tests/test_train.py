@@ -357,6 +357,49 @@ def test_bench_val_scores_a_checkpoint_as_training_validated_it(triplets, tmp_pa
     assert "| run | plain | no |" in (tmp_path / "val/val.md").read_text()
 
 
+def test_an_oracle_depth_run_trains_on_the_true_surface_and_localize_refuses_it(triplets, tmp_path):
+    """`--depth-input truth`: Geo-LoFTR's I_C is the window's true-surface depth (normalised as the
+    product's), the checkpoint says so, bench val feeds it that depth, and localize will not fly it."""
+    from geoloftr.preprocess import normalize_depth
+    from geoloftr.triplet_dataset import depth_input_of
+
+    product = np.array([[2.0, 4.0], [np.nan, 1.0]], np.float16) / 4
+    truth = np.array([[8.0, 6.0], [5.0, np.nan]], np.float32)  # metres below z_top
+    np.testing.assert_array_equal(depth_input_of({"depth1": product, "truth_depth1": truth}, "truth"),
+                                  [[1.0, 0.75], [0.625, 0.0]])
+    np.testing.assert_array_equal(depth_input_of({"depth1": product, "truth_depth1": truth}, "product"),
+                                  [[0.5, 1.0], [0.0, 0.25]])
+    ds = TripletDataset(triplets, "all", depth_input="truth")
+    bumpy = {**ds.arrays(0)}
+    bumpy["truth_depth1"] = bumpy["truth_depth1"] + np.linspace(0, 3, bumpy["truth_depth1"].shape[1])
+    ds.arrays = lambda i: bumpy  # the test site's product DTM is its true surface: make them differ
+    np.testing.assert_allclose(ds[0]["depth1"][0].numpy(), normalize_depth(bumpy["truth_depth1"]))
+    train(tiny_run(triplets, tmp_path / "run", steps=4, val_every=4, ckpt_every=4, depth_input="truth"))
+    assert read_checkpoint(tmp_path / "run/last.pt")["extra"]["depth_input"] == "truth"
+    with open(tmp_path / "run/metrics.csv", newline="") as f:
+        logged = [r for r in csv.DictReader(f) if r["val_precision_3px"]][-1]
+    res = CliRunner().invoke(app, ["bench", "val", "--weights", f"run={tmp_path / 'run/last.pt'}", "--triplets",
+                                   f"plain={triplets}", "--out", str(tmp_path / "val")])
+    assert res.exit_code == 0, res.output
+    row = json.loads((tmp_path / "val/val.json").read_text())["rows"][0]
+    assert row["val_precision_3px"] == pytest.approx(float(logged["val_precision_3px"]), rel=1e-4, abs=1e-6)
+    renders = triplets.parent / "renders"
+    query, map_path = sorted(renders.glob("queries/*.png"))[0], sorted(renders.glob("maps/*.tif"))[0]
+    res = CliRunner().invoke(app, ["localize", str(query), "--map", str(map_path), "--matcher", "geoloftr",
+                                   "--weights", str(tmp_path / "run/last.pt")])
+    assert res.exit_code == 2 and "oracle experiment" in res.output and "Traceback" not in res.output
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--depth-input", "lidar"], "--depth-input 'lidar': choose one of product, truth"),
+    (["--model", "loftr", "--depth-input", "truth"], "--depth-input needs --model geoloftr"),
+])
+def test_bad_depth_input(triplets, tmp_path, extra, message):
+    res = _cli(["--triplets", str(triplets), "--out", str(tmp_path / "r"), "--config", "tiny", *extra])
+    assert res.exit_code == 2 and message in res.output and "Traceback" not in res.output
+    assert not (tmp_path / "r").exists()
+
+
 def test_bench_val_bad_input(triplets, tmp_path):
     res = CliRunner().invoke(app, ["bench", "val", "--weights", "no-equals-sign", "--triplets", f"t={triplets}",
                                    "--out", str(tmp_path / "val")])

@@ -55,12 +55,14 @@ def _same_triplets(plain, relit, folder) -> None:
 
 
 def score_pair(matcher, arrays: dict) -> dict:
-    """Match one stored triplet; counts of matches, matches with a true warp, right at 1 and 3 px."""
+    """Match one stored triplet (Geo-LoFTR given the depth its weights were trained on); counts of matches,
+    matches with a true warp, right at 1 and 3 px."""
     import torch
 
+    from geoloftr.triplet_dataset import depth_input_of
     from geoloftr.warp import GEOMETRY_KEYS, warp_query_to_window
 
-    depth = np.nan_to_num(arrays["depth1"].astype(np.float32), nan=0.0) if matcher.uses_depth else None
+    depth = depth_input_of(arrays, matcher.depth_input) if matcher.uses_depth else None
     t = time.perf_counter()
     m = matcher.match(arrays["image0"], arrays["image1"], depth)
     seconds = time.perf_counter() - t

@@ -22,7 +22,7 @@ def run_val(checkpoints: dict[str, str], triplets: dict[str, str], out: str | os
             val_max: int = 200, batch: int = 4, threads: int | None = None) -> dict:
     """Score each {name: checkpoint} on the validation split of each {name: triplets folder};
     writes OUT/val.json and OUT/val.md, returns the JSON."""
-    from geoloftr.checkpoints import load_model
+    from geoloftr.checkpoints import checkpoint_depth_input, load_model, read_checkpoint
     from geoloftr.train import evaluate, spread
     from geoloftr.triplet_dataset import TripletDataset
 
@@ -32,17 +32,21 @@ def run_val(checkpoints: dict[str, str], triplets: dict[str, str], out: str | os
         torch.set_num_threads(threads)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     models = {name: load_model(path).to(device) for name, path in checkpoints.items()}  # fail before scoring
+    # each model sees the depth it was trained on (a checkpoint of `train --depth-input truth`: the true surface)
+    depth_of = {name: checkpoint_depth_input(read_checkpoint(path)) for name, path in checkpoints.items()}
     sets = {}
     for name, folder in triplets.items():
-        ds = TripletDataset(folder, split="all")
-        idx = [i for i, e in enumerate(ds.entries) if e["split"] == "val"]
-        if not idx:
-            raise UserError(f"{folder}: no validation triplets; make it with --val-fraction > 0")
-        sets[name] = (Subset(ds, spread(idx, val_max)), ds.meta)
+        for depth_input in sorted(set(depth_of.values())):
+            ds = TripletDataset(folder, split="all", depth_input=depth_input)
+            idx = [i for i, e in enumerate(ds.entries) if e["split"] == "val"]
+            if not idx:
+                raise UserError(f"{folder}: no validation triplets; make it with --val-fraction > 0")
+            sets[name, depth_input] = (Subset(ds, spread(idx, val_max)), ds.meta)
     rows = []
     with torch.no_grad():
         for mname, model in models.items():
-            for tname, (subset, meta) in sets.items():
+            for tname in triplets:
+                subset, meta = sets[tname, depth_of[mname]]
                 loader = DataLoader(subset, batch_size=batch)
                 rows.append({"checkpoint": mname, "triplets": tname, **evaluate(model, loader, device),
                              "relit_windows": bool(meta.get("relight"))})

@@ -150,7 +150,12 @@ def _matcher(matcher: str | Matcher | None, weights, relit: bool) -> Matcher:
         if weights is not None:
             raise UserError("pass weights when naming the matcher, not with a Matcher instance")
         return matcher
-    return make_matcher(matcher or default_matcher(), None if weights is None else str(weights), relit=relit)
+    m = make_matcher(matcher or default_matcher(), None if weights is None else str(weights), relit=relit)
+    if m.uses_depth and m.depth_input != "product":
+        raise UserError(f"{m.weights}: trained with the true surface as its depth (train --depth-input "
+                        f"{m.depth_input}, an oracle experiment); a flight has only the DTM: score it with "
+                        "`mars-mbl bench sun-val`, localize with weights trained on the product DTM")
+    return m
 
 
 def _finish(record: dict, times: dict, t_start: float, out, reason: str | None = None, **fields) -> dict:

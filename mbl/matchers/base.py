@@ -45,6 +45,7 @@ class Matcher:
 
     name: str = ""
     uses_depth: bool = False  # True when window features depend on the window's depth
+    depth_input: str = "product"  # the depth it was trained on (geoloftr.triplet_dataset.DEPTH_INPUTS)
     weights: str | None = None  # what the output reports as the weights used
     # How many of its matches localization keeps (LocalizeConfig leaves them to the matcher): the best
     # `top_k_per_window` of each window, then a global confidence threshold lowered until `min_matches`

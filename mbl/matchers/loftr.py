@@ -31,12 +31,13 @@ def _sha256(path: Path) -> str:
 
 
 @functools.cache
-def _model_and_input(path: Path, mtime_ns: int) -> tuple[str, str]:
-    """(model kind, map input) of a checkpoint, read once per file version (a read is a full torch.load)."""
-    from geoloftr.checkpoints import checkpoint_map_input, read_checkpoint
+def _markers(path: Path, mtime_ns: int) -> tuple[str, str, str]:
+    """(model kind, map input, depth input) of our checkpoint, read once per file version (a read is a
+    full torch.load)."""
+    from geoloftr.checkpoints import checkpoint_depth_input, checkpoint_map_input, read_checkpoint
 
     ckpt = read_checkpoint(path)
-    return ckpt["model"], checkpoint_map_input(ckpt)
+    return ckpt["model"], checkpoint_map_input(ckpt), checkpoint_depth_input(ckpt)
 
 
 def shipped_checkpoint(kind: str, relit: bool = False) -> Path | None:
@@ -46,7 +47,7 @@ def shipped_checkpoint(kind: str, relit: bool = False) -> Path | None:
 
     found = {}
     for path in shipped_weights():
-        model, map_input = _model_and_input(path, path.stat().st_mtime_ns)
+        model, map_input, _ = _markers(path, path.stat().st_mtime_ns)
         if model == kind:
             found.setdefault(map_input, path)
     return found.get("relit" if relit else "plain") or found.get("plain")
@@ -92,6 +93,10 @@ class LoftrMatcher(Matcher):
                             "or use --matcher sift")
         self.device = device or torch_device()
         self.model = load_matcher_model(kind, path).to(self.device)
+        try:
+            self.depth_input = _markers(path, path.stat().st_mtime_ns)[2]
+        except UserError:  # a public release: trained on a product DTM's depth
+            self.depth_input = "product"
         self.weights = str(path)
         self._sha = _sha256(path)
         self._torch = torch
