@@ -36,7 +36,7 @@ from rich.console import Console
 
 from martian_cli.errors import UserError
 from martian_cli.fileio import Manifest, atomic_path, parse_shard, read_json
-from martian_cli.geotiff import check_elevation_raster, read_grid
+from martian_cli.geotiff import read_dtm_grid
 from martian_cli.progress import progress_bar
 from martian_cli.relight_config import RelightConfig
 from martian_cli.relight_files import _covering_window
@@ -185,10 +185,7 @@ def make_triplets(renders: str | Path | list, out: str | Path, *, size: tuple[in
 
 def _check_dtm(path: Path, m: MapRender) -> Path:
     """An elevation GeoTIFF in map m's CRS that covers it, or a one-line UserError."""
-    check_elevation_raster(path)
-    grid = read_grid(path)
-    if not grid.crs.same_as(m.grid.crs):
-        raise UserError(f"--dtm {path} is in another CRS than map {m.name}; reproject it onto the map's CRS first")
+    grid = read_dtm_grid(path, m.grid)
     if _covering_window(grid, m.grid.bounds) is None:
         raise UserError(f"--dtm {path} does not cover map {m.name}; give an elevation of the whole map area")
     return path

@@ -230,6 +230,17 @@ def check_elevation_raster(path: str | os.PathLike, option: str = "--dtm") -> No
                         "metres (float32, or 16/32-bit integers)")
 
 
+def read_dtm_grid(path: str | os.PathLike, map_grid: Grid, option: str = "--dtm") -> Grid:
+    """The grid of an elevation raster that is to serve a map: refused when it is an 8-bit image or in
+    another CRS than the map (reproject first: posts are looked up by map coordinates)."""
+    check_elevation_raster(path, option)
+    grid = read_grid(path)
+    if not grid.crs.same_as(map_grid.crs):
+        raise UserError(f"{option} {path}: the DTM is in another CRS ({grid.crs.to_dict()}) than the map "
+                        f"({map_grid.crs.to_dict()}); reproject it onto the map's CRS first")
+    return grid
+
+
 def _read_window(tif, page, c0, r0, w, h) -> np.ndarray:
     if c0 == 0 and r0 == 0 and w == page.imagewidth and h == page.imagelength:
         return page.asarray()

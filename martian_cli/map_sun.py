@@ -6,9 +6,19 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from .errors import UserError
 from .fileio import read_json
 from .layout import SITE_FILES, SITE_JSON, sidecar_of
 from .sun import check_sun
+
+
+def required_map_sun(path: str | os.PathLike) -> tuple[float, float]:
+    """`map_sun_from_metadata`, or a one-line error saying where it looked and how to give the sun."""
+    sun = map_sun_from_metadata(path)
+    if sun is None:
+        raise UserError(f"{path}: no acquisition sun in its metadata (no sun in {sidecar_of(path).name}, no "
+                        f"{SITE_JSON} baked_sun, no PDS3 label); give --map-sun EL,AZ")
+    return sun
 
 
 def map_sun_from_metadata(path: str | os.PathLike) -> tuple[float, float] | None:

@@ -11,9 +11,8 @@ from pathlib import Path
 
 from .errors import UserError
 from .fileio import check_outputs, check_writable
-from .geotiff import check_elevation_raster, read_geotiff, read_grid, write_geotiff
-from .layout import sidecar_of
-from .map_sun import map_sun_from_metadata
+from .geotiff import read_dtm_grid, read_geotiff, read_grid, write_geotiff
+from .map_sun import required_map_sun
 from .relight import relight
 from .relight_config import RelightConfig
 from .site import resample_to
@@ -45,11 +44,7 @@ def relight_geotiff(map_path: str | os.PathLike, dtm_path: str | os.PathLike, ou
     check_writable(out_path, "--out")
     check_writable(conf_path, "--confidence")
     grid = read_grid(map_path)
-    dtm_grid = read_grid(dtm_path)
-    check_elevation_raster(dtm_path)
-    if not dtm_grid.crs.same_as(grid.crs):
-        raise UserError(f"{dtm_path} is in another CRS ({dtm_grid.crs.to_dict()}) than the map "
-                        f"({grid.crs.to_dict()}); reproject the DTM onto the map's CRS first")
+    dtm_grid = read_dtm_grid(dtm_path, grid)
     window = _covering_window(dtm_grid, grid.bounds)
     if window is None:
         xmin, ymin, xmax, ymax = grid.bounds
@@ -57,12 +52,7 @@ def relight_geotiff(map_path: str | os.PathLike, dtm_path: str | os.PathLike, ou
         raise UserError(f"{dtm_path} (x {dx0:.1f}..{dx1:.1f}, y {dy0:.1f}..{dy1:.1f} m) does not cover the map "
                         f"(x {xmin:.1f}..{xmax:.1f}, y {ymin:.1f}..{ymax:.1f} m); give a DTM of the whole map area")
 
-    if map_sun is None:
-        map_sun = map_sun_from_metadata(map_path)
-        if map_sun is None:
-            raise UserError(f"{map_path}: no acquisition sun in its metadata (no {sidecar_of(map_path).name} "
-                            "with a sun, no site.json baked_sun, no PDS3 label); give --map-sun EL,AZ")
-    map_sun = check_sun(map_sun, "map sun")
+    map_sun = check_sun(required_map_sun(map_path) if map_sun is None else map_sun, "map sun")
     timed = utc is not None or date is not None or lmst is not None
     if target_sun is not None and timed:
         raise UserError("give the flight's sun either as --query-sun EL,AZ or as a time (--utc, or --date with "

@@ -31,9 +31,9 @@ from .fileio import (
     read_json,
     write_json,
 )
-from .geotiff import check_elevation_raster, read_geotiff, read_grid, write_geotiff
+from .geotiff import read_dtm_grid, read_geotiff, read_grid, write_geotiff
 from .layout import sidecar_of
-from .map_sun import map_sun_from_metadata
+from .map_sun import required_map_sun
 from .relight_files import _covering_window
 from .sfs import SfsConfig, TileResult, solve_tile
 from .site import resample_to
@@ -145,16 +145,8 @@ def _check_inputs(map_paths: list[Path], dtm_path: Path, map_suns):
                         "(in the order MAP.tif, then each --map), or not at all to read the maps' metadata")
     suns = []
     for i, p in enumerate(map_paths):
-        sun = map_suns[i] if map_suns else map_sun_from_metadata(p)
-        if sun is None:
-            raise UserError(f"{p}: no acquisition sun in its metadata (no {p.with_suffix('.json').name} with a sun, no "
-                            "site.json baked_sun, no PDS3 label); give --map-sun EL,AZ")
-        suns.append(check_sun(sun, f"the sun of {p}"))
-    check_elevation_raster(dtm_path)
-    dtm_grid = read_grid(dtm_path)
-    if not dtm_grid.crs.same_as(grid.crs):
-        raise UserError(f"{dtm_path} is in another CRS ({dtm_grid.crs.to_dict()}) than the map ({grid.crs.to_dict()}); "
-                        "reproject the DTM onto the map's CRS first")
+        suns.append(check_sun(map_suns[i] if map_suns else required_map_sun(p), f"the sun of {p}"))
+    dtm_grid = read_dtm_grid(dtm_path, grid)
     if _covering_window(dtm_grid, grid.bounds) is None:
         raise UserError(f"{dtm_path} does not cover the map {map_paths[0]}; give a DTM of the whole map area")
     return grid, dtm_grid, suns

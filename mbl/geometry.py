@@ -17,7 +17,7 @@ import numpy as np
 
 from martian_cli.errors import UserError
 from martian_cli.frames import Grid, PinholeCamera
-from martian_cli.geotiff import Raster, check_elevation_raster, read_geotiff, read_grid
+from martian_cli.geotiff import Raster, read_dtm_grid, read_geotiff, read_grid
 from martian_cli.layout import MapFiles, sidecar_of
 from martian_cli.site import resample_to, sample_pixels
 
@@ -39,11 +39,7 @@ class DtmElevation(Elevation):
 
     def __init__(self, path: str | os.PathLike, map_grid: Grid, area_bounds, z_top: float | None = None):
         path = Path(path)
-        dtm_grid = read_grid(path)
-        check_elevation_raster(path)
-        if not dtm_grid.crs.same_as(map_grid.crs):
-            raise UserError(f"{path}: the DTM is in another CRS than the map ({dtm_grid.crs.to_dict()} vs "
-                            f"{map_grid.crs.to_dict()}); reproject it onto the map's CRS first")
+        dtm_grid = read_dtm_grid(path, map_grid)
         xmin, ymin, xmax, ymax = area_bounds
         dx0, dy0, dx1, dy1 = dtm_grid.bounds
         if dx0 >= xmax or dx1 <= xmin or dy0 >= ymax or dy1 <= ymin:

@@ -16,8 +16,8 @@ from martian_cli.errors import UserError
 from martian_cli.fileio import check_outputs, check_writable, read_json, read_user_json
 from martian_cli.frames import Grid, PinholeCamera, camera_from_dict
 from martian_cli.geotiff import read_grid
-from martian_cli.layout import SITE_JSON, MapFiles, sidecar_of
-from martian_cli.map_sun import map_sun_from_metadata
+from martian_cli.layout import MapFiles, sidecar_of
+from martian_cli.map_sun import required_map_sun
 from martian_cli.relight_config import RelightConfig
 from martian_cli.sun import check_sun, daytime_sun
 
@@ -144,12 +144,7 @@ def resolve_map_sun(map_path: str | os.PathLike, map_sun=None) -> tuple[tuple[fl
     """The map's acquisition sun (elevation, compass azimuth; degrees) and where it came from."""
     if map_sun is not None:
         return check_sun(map_sun, "--map-sun"), "given"
-    sun = map_sun_from_metadata(map_path)
-    if sun is None:
-        raise UserError(f"{map_path}: relighting needs the map's sun and its metadata records none (no sun in "
-                        f"{sidecar_of(map_path).name}, no {SITE_JSON} baked_sun, no PDS3 label); "
-                        "give --map-sun EL,AZ")
-    return sun, f"metadata of {map_path}"
+    return required_map_sun(map_path), f"metadata of {map_path}"
 
 
 def resolve_query_sun(query_sun, query_path: str | os.PathLike | None, grid: Grid) -> tuple[tuple[float, float], dict]:
