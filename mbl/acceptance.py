@@ -39,6 +39,7 @@ WRONG_M = 5.0  # a pose farther than this from the truth is a wrong fix (issue 1
 # the calibration's thresholds are per variant name NAME[+relight][+tilt], as `bench` names its runs
 RELIGHT_SUFFIX = "+relight"  # matched against the map relit to the query's sun
 TILT_SUFFIX = "+tilt"  # PnP given the camera's attitude (an IMU's pitch and roll)
+SFS_SUFFIX = "+sfs"  # bench only: relit from a DTM refined by shape from shading (NAME+sfs+relight)
 
 
 @dataclass(frozen=True)
@@ -94,6 +95,12 @@ def confidence(ev: dict, model: dict | None = None) -> float:
 def variant_name(matcher: str, relight: bool, tilt: bool) -> str:
     """The name a localization's pose is calibrated under: sift, sift+relight, sift+relight+tilt, ..."""
     return matcher + (RELIGHT_SUFFIX if relight else "") + (TILT_SUFFIX if tilt else "")
+
+
+def calibrated_name(variant: str) -> str:
+    """The name a bench variant's poses are judged and calibrated under: the one `localize` gives the same
+    run, which cannot tell a refined DTM from a product one (disk-lg+sfs+relight+tilt -> disk-lg+relight+tilt)."""
+    return variant.replace(SFS_SUFFIX + RELIGHT_SUFFIX, RELIGHT_SUFFIX)
 
 
 def threshold(level: str, matcher: str) -> float:

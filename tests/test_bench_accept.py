@@ -95,6 +95,21 @@ def test_rows_are_judged_by_the_installed_calibration(tmp_path, monkeypatch):
     assert judged(older) == older  # rows from before the pose columns stay as they were
 
 
+def test_a_refined_dtm_variant_is_judged_and_calibrated_as_localize_names_it(monkeypatch):
+    """localize cannot tell a refined DTM from a product one: NAME+sfs+relight[+tilt] rows take (and fit)
+    the thresholds of NAME+relight[+tilt]."""
+    cal = {"features": list(FEATURES), "model": {"coef": [4.0] + [0] * (len(FEATURES) - 1), "intercept": -4.0 * np.log(30)},
+           "levels": {lv: {"*": 0.5, "sift+relight": 0.999} for lv in ("strict", "default", "permissive")}}
+    monkeypatch.setattr("mbl.acceptance.calibration", lambda *a: cal)
+    row = {**_rows(1)[0], "num_inliers": 100, "ev_hull_share": 0.4, "pose_error_m": 0.4}
+    assert judged({**row, "matcher": "sift+sfs+relight+tilt"})["status"] == "ok"  # sift+relight+tilt: the pool's
+    assert judged({**row, "matcher": "sift+sfs+relight"})["status"] == "failed"  # sift+relight's 0.999
+    rows = _rows()
+    for r in rows[::4]:  # a quarter of them, all sift's
+        r["matcher"] = "disk-lg+sfs+relight"
+    assert set(calibrate(rows)["points"]) == {"sift", "disk-lg", "disk-lg+relight"}
+
+
 def test_accuracy_tables_show_the_share_of_ok_poses_that_are_wrong():
     from mbl.bench.report import condition_metrics
 

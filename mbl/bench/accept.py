@@ -6,7 +6,9 @@ truth (`pose_error_m`). From those rows, pooled over matchers and conditions:
 - per matcher and acceptance level, the lowest confidence threshold at which the share of accepted
   poses that are wrong stays at the level's target (strict 0.1%, default 1%, permissive 5%), among the
   poses that pass the plausibility tests, never below the pooled threshold `*` (which serves matchers
-  without rows): with a handful of poses a matcher's own threshold says little, the pool more.
+  without rows): with a handful of poses a matcher's own threshold says little, the pool more. A
+  matcher is named as `localize` will name it (`mbl.acceptance.calibrated_name`): the bench's
+  NAME+sfs+relight[+tilt] rows count as NAME+relight[+tilt], since a refined DTM is just a DTM to localize.
 It writes accept.json (the calibration, in the format of mbl/acceptance.json), accept.md (the operating
 points) and accept.png (share of right poses kept vs share of wrong poses accepted, one line per matcher).
 """
@@ -26,6 +28,7 @@ from mbl.acceptance import (
     CALIBRATION_FILE,
     FEATURES,
     WRONG_M,
+    calibrated_name,
     confidence_features,
     implausible,
 )
@@ -94,13 +97,14 @@ def calibrate(rows: list[dict]) -> dict:
     conf = 1.0 / (1.0 + np.exp(-np.clip(X @ coef + intercept, -50, 50)))  # `confidence` of each row
     wrong = err > WRONG_M
     ok_plaus = np.array([implausible(evidence_of(r)) is None for r in rows])
-    matchers = sorted({r["matcher"] for r in rows})
+    names = np.array([calibrated_name(r["matcher"]) for r in rows])  # as localize will judge them
+    matchers = sorted(set(names))
     levels: dict[str, dict[str, float]] = {lv: {} for lv in ACCEPT_LEVELS}
     for lv in ACCEPT_LEVELS:
         pooled = lowest_threshold(conf[ok_plaus], wrong[ok_plaus], TARGETS[lv], MIN_CONFIDENCE[lv])
         levels[lv]["*"] = pooled
         for m in matchers:
-            sel = ok_plaus & np.array([r["matcher"] == m for r in rows])
+            sel = ok_plaus & (names == m)
             if sel.any():
                 levels[lv][m] = max(pooled, lowest_threshold(conf[sel], wrong[sel], TARGETS[lv], pooled))
     for key in levels["default"]:  # a looser level never asks for more (the candidates are observed values)
@@ -108,7 +112,7 @@ def calibrate(rows: list[dict]) -> dict:
         levels["strict"][key] = max(levels["strict"][key], levels["default"][key])
     points = {}
     for m in matchers:
-        sel = np.array([r["matcher"] == m for r in rows])
+        sel = names == m
         c, w, p = conf[sel], wrong[sel], ok_plaus[sel]
         points[m] = {"poses": int(sel.sum()), "right": int((~w).sum()), "wrong": int(w.sum()), "levels": {}}
         for lv in ACCEPT_LEVELS:
@@ -122,7 +126,7 @@ def calibrate(rows: list[dict]) -> dict:
            "levels": {lv: {k: round(v, 4) for k, v in d.items()} for lv, d in levels.items()},
            "rows": len(rows)}
     return {"calibration": cal, "points": points, "conf": conf, "wrong": wrong, "plausible": ok_plaus,
-            "matcher": [r["matcher"] for r in rows]}
+            "matcher": list(names)}
 
 
 def _share(a, b) -> float | None:

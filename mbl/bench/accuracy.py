@@ -31,7 +31,7 @@ import numpy as np
 from martian_cli.errors import UserError
 from martian_cli.fileio import parse_shard, read_json, write_json
 from martian_cli.layout import sidecar_of
-from mbl.acceptance import RELIGHT_SUFFIX, TILT_SUFFIX
+from mbl.acceptance import RELIGHT_SUFFIX, SFS_SUFFIX, TILT_SUFFIX
 from mbl.cache import FeatureCache
 from mbl.gravity_pnp import imu_tilt_reading
 from mbl.matchers.base import Matcher
@@ -154,7 +154,7 @@ def default_matchers(weights: dict[str, str]) -> list[str]:
     return plain + [m + RELIGHT_SUFFIX for m in DEFAULT_RELIT if m in plain]
 
 
-SFS_RELIGHT_SUFFIX = "+sfs" + RELIGHT_SUFFIX  # relit from the DTM refined by shape from shading
+SFS_RELIGHT_SUFFIX = SFS_SUFFIX + RELIGHT_SUFFIX  # relit from the DTM refined by shape from shading
 # TILT_SUFFIX comes last of all: PnP given the camera's attitude as an IMU measures it (the true pitch and
 # roll plus Gaussian noise of the protocol's tilt_noise_deg per axis; mbl.gravity_pnp)
 

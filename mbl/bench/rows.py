@@ -8,7 +8,7 @@ import json
 import os
 from pathlib import Path
 
-from mbl.acceptance import TILT_SUFFIX, confidence, judge
+from mbl.acceptance import TILT_SUFFIX, calibrated_name, confidence, judge
 
 # localize's evidence about a pose (mbl.acceptance), kept per row to calibrate what "ok" may mean
 EVIDENCE_KEYS = ("confidence", "inlier_ratio", "hull_share", "reprojection_rms_px", "windows_with_inliers", "runner_up_inliers",
@@ -43,7 +43,7 @@ def judged(row: dict, level: str = "default") -> dict:
         return row
     ev = evidence_of(row)
     ev["confidence"] = round(confidence(ev), 4)
-    reason = judge(ev, row["matcher"], level)
+    reason = judge(ev, calibrated_name(row["matcher"]), level)
     row = {**row, "ev_confidence": ev["confidence"]}
     if reason is None:
         row.update(status="ok", reason=None, error_m=row["pose_error_m"], error_xy_m=row["pose_error_xy_m"],
