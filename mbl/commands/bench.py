@@ -162,7 +162,8 @@ def register(app: typer.Typer) -> None:
         matcher: List[str] = typer.Option([], "--matcher", help="A registry matcher (geoloftr, loftr, sift, disk-lg, "
                                           "aliked-lg), repeated; shipped weights for loftr/geoloftr."),
         checkpoint: List[str] = typer.Option([], "--checkpoint", help="LABEL=KIND:CKPT, repeated: a loftr/geoloftr "
-                                             "checkpoint scored as LABEL (e.g. geo-new=geoloftr:runs/geo/best.pt)."),
+                                             "checkpoint scored as LABEL (e.g. geo-new=geoloftr:runs/geo/best.pt); a Geo-LoFTR trained with "
+                                             "--depth-input truth is fed the windows' true-surface depth."),
         max_pairs: Optional[int] = typer.Option(None, "--max-pairs", help="Score at most this many triplets "
                                                 "(a count), spread over the folder. Default: all."),
         threads: Optional[int] = typer.Option(None, "--threads", help="PyTorch CPU threads (a count, >= 1)."),
