@@ -342,15 +342,20 @@ def test_torchrun_two_cpu_processes(triplets, tmp_path):
     assert list(losses_of(run)) == [1, 2]
 
 
-def test_bench_val_scores_a_checkpoint_as_training_validated_it(triplets, tmp_path):
-    """`bench val` on a run's last checkpoint gives the precision the run logged at that step."""
-    train(tiny_run(triplets, tmp_path / "run", steps=4, val_every=4, ckpt_every=4))
+def _logged_and_bench_val(triplets: Path, tmp_path: Path) -> tuple[dict, dict]:
+    """The last validation `train` logged in tmp_path/run, and `bench val`'s row for its last checkpoint."""
     with open(tmp_path / "run/metrics.csv", newline="") as f:
         logged = [r for r in csv.DictReader(f) if r["val_precision_3px"]][-1]
     res = CliRunner().invoke(app, ["bench", "val", "--weights", f"run={tmp_path / 'run/last.pt'}", "--triplets",
                                    f"plain={triplets}", "--out", str(tmp_path / "val")])
     assert res.exit_code == 0, res.output
-    row = json.loads((tmp_path / "val/val.json").read_text())["rows"][0]
+    return logged, json.loads((tmp_path / "val/val.json").read_text())["rows"][0]
+
+
+def test_bench_val_scores_a_checkpoint_as_training_validated_it(triplets, tmp_path):
+    """`bench val` on a run's last checkpoint gives the precision the run logged at that step."""
+    train(tiny_run(triplets, tmp_path / "run", steps=4, val_every=4, ckpt_every=4))
+    logged, row = _logged_and_bench_val(triplets, tmp_path)
     assert (row["checkpoint"], row["triplets"], row["relit_windows"]) == ("run", "plain", False)
     for key in ("val_precision_1px", "val_precision_3px", "val_matches_per_pair"):
         assert row[key] == pytest.approx(float(logged[key]), rel=1e-4, abs=1e-6), key
@@ -376,12 +381,7 @@ def test_an_oracle_depth_run_trains_on_the_true_surface_and_localize_refuses_it(
     np.testing.assert_allclose(ds[0]["depth1"][0].numpy(), normalize_depth(bumpy["truth_depth1"]))
     train(tiny_run(triplets, tmp_path / "run", steps=4, val_every=4, ckpt_every=4, depth_input="truth"))
     assert read_checkpoint(tmp_path / "run/last.pt")["extra"]["depth_input"] == "truth"
-    with open(tmp_path / "run/metrics.csv", newline="") as f:
-        logged = [r for r in csv.DictReader(f) if r["val_precision_3px"]][-1]
-    res = CliRunner().invoke(app, ["bench", "val", "--weights", f"run={tmp_path / 'run/last.pt'}", "--triplets",
-                                   f"plain={triplets}", "--out", str(tmp_path / "val")])
-    assert res.exit_code == 0, res.output
-    row = json.loads((tmp_path / "val/val.json").read_text())["rows"][0]
+    logged, row = _logged_and_bench_val(triplets, tmp_path)
     assert row["val_precision_3px"] == pytest.approx(float(logged["val_precision_3px"]), rel=1e-4, abs=1e-6)
     renders = triplets.parent / "renders"
     query, map_path = sorted(renders.glob("queries/*.png"))[0], sorted(renders.glob("maps/*.tif"))[0]
