@@ -20,15 +20,10 @@ from .frames import MARTIAN_CAMERA, AzConvention, PinholeCamera, camera_from_dic
 from .layout import map_item, query_item
 from .progress import progress_bar
 from .realism import Realism, realism_from_dict
-from .render import (
-    Pose,
-    SiteRenderer,
-    Sun,
-    check_elevation,
-    write_map,
-    write_observation,
-)
+from .render import Pose, SiteRenderer, check_elevation
+from .render_files import write_map, write_observation
 from .site import load_site
+from .sun import Sun
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,7 @@ import numpy as np
 from .errors import UserError
 from .frames import Grid
 
-EXPOSURE_PERCENTILE, EXPOSURE_LEVEL = 99.5, 0.9  # the renderer's auto exposure (render.to_gray)
+EXPOSURE_PERCENTILE, EXPOSURE_LEVEL = 99.5, 0.9  # the renderer's auto exposure (render_files.to_gray)
 
 
 def auto_gain(radiance: np.ndarray) -> float:

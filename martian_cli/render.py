@@ -1,13 +1,13 @@
 """MARTIAN renders of a site: orthographic maps, perspective observations, and datasets of both.
 
-No `bpy` here: `martian_cli.blender` owns Blender. This module chooses what to build (terrain crops at
-the resolution a frame needs, a coarse far field that still casts shadows into the crop), converts
-between the world frame W (map CRS metres, z = elevation) and Blender's local frame in one place
-(`LocalFrame`), and writes the on-disk contracts of DESIGN.md atomically.
+No `bpy` here: `martian_cli.blender` owns Blender. This module checks the sun, chooses what to build
+(terrain crops at the resolution a frame needs, a coarse far field that still casts shadows into the
+crop; the sampling is `martian_cli.render_terrain`, as is the one conversion between the world frame W
+and Blender's local frame) and renders in one shot (`render`); `martian_cli.render_files` writes the
+on-disk contracts of DESIGN.md.
 
 Renders are made from the site's true surface and albedo where it has them (synthetic sites), else from
-the DTM and orthoimage. A map's `_depth.tif` is the PRODUCT DTM seen by the map camera (what a vehicle
-has); `_truth_depth.tif` is the rendered surface's Z pass (evaluation only). Both: elevation = z_top - depth.
+the DTM and orthoimage.
 """
 
 from __future__ import annotations
@@ -19,12 +19,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy import ndimage
 
-from .blender import BlenderScene, HeightField, RenderSettings, Texture
+from .blender import BlenderScene, HeightField, RenderSettings
 from .errors import UserError
-from .fileio import atomic_path, write_json
-from .filters import fill_nearest
 from .frames import (
     MARTIAN_CAMERA,
     AzConvention,
@@ -32,16 +29,15 @@ from .frames import (
     PinholeCamera,
     rotation_from_ypr,
 )
-from .geotiff import Raster, read_grid, write_geotiff
-from .layout import map_files, query_files
+from .geotiff import read_grid
 from .progress import progress_bar
-from .realism import EXPOSURE_LEVEL, EXPOSURE_PERCENTILE, auto_gain
+from .render_files import check_name, write_map, write_observation
+from .render_terrain import LocalFrame, _intersect, coarser_spacing, mesh_spacing, sample_lattice, texture_crop
 from .site import load_site, resample_to, sample_bilinear
 from .site_folder import Site
 from .sun import Sun, daytime_sun
 
 DEFAULT_MAX_VERTICES = 1_500_000  # terrain vertices per frame: about 2 GB peak RSS with Blender and Cycles
-MAX_UPSAMPLE = 4  # finest mesh: a quarter of the surface's posting
 FAR_FIELD_VERTICES = 512  # far-field lattice per side at most
 
 
@@ -84,120 +80,6 @@ def make_sun(site: Site | None = None, el: float | None = None, az: float | None
     if not math.isfinite(az):
         raise UserError(f"sun azimuth {az} deg: must be a finite number of degrees")
     return Sun(float(el), float(convention.to_compass(az)))
-
-
-# --------------------------------------------------------------------------------- terrain sampling
-
-@dataclass(frozen=True)
-class LocalFrame:
-    """Blender's frame: world minus `origin` (the surface grid's centre and a round elevation)."""
-
-    origin: np.ndarray
-
-    def to_local(self, p_world) -> np.ndarray:
-        return np.asarray(p_world, dtype=np.float64) - self.origin
-
-    def heightfield(self, hf: HeightField) -> HeightField:
-        return HeightField((hf.z - self.origin[2]).astype(np.float32), hf.x0 - self.origin[0],
-                           hf.y0 - self.origin[1], hf.spacing)
-
-    def texture(self, tex: Texture) -> Texture:
-        return Texture(tex.data, tex.x0 - self.origin[0], tex.y0 - self.origin[1], tex.res)
-
-
-def _intersect(a, b):
-    return (max(a[0], b[0]), max(a[1], b[1]), min(a[2], b[2]), min(a[3], b[3]))
-
-
-def mesh_spacing(surface_res: float, wanted: float) -> float:
-    """Lattice spacing for a wanted ground resolution: an integer fraction (up to 1/4) or multiple of
-    the surface's posting, so the surface's own samples stay vertices."""
-    if wanted < surface_res:
-        return surface_res / min(MAX_UPSAMPLE, math.ceil(surface_res / wanted - 1e-6))
-    return surface_res * max(1, math.floor(wanted / surface_res + 1e-6))
-
-
-def coarser_spacing(surface_res: float, spacing: float) -> float:
-    """The next allowed lattice spacing above `spacing` (see `mesh_spacing`)."""
-    if spacing < surface_res * (1 - 1e-9):
-        return surface_res / (round(surface_res / spacing) - 1)
-    return surface_res * (round(spacing / surface_res) + 1)
-
-
-def sample_lattice(raster: Raster, bounds, spacing: float) -> HeightField:
-    """Elevations on a lattice of `spacing` aligned with the raster's pixel centres, covering `bounds`
-    within the raster (up to its outer pixel edges, edge values held). Upsampling is cubic, decimation
-    is low-pass filtered; lattice points next to no-data are NaN."""
-    g = raster.grid
-    xc0, yc0 = (float(v) for v in g.pixel_to_world(0, 0))
-    xmin, ymin, xmax, ymax = _intersect(bounds, g.bounds)
-    # one node at or beyond each side, so the mesh covers the bounds' edges
-    i0, i1 = math.floor((xmin - xc0) / spacing + 1e-9), math.ceil((xmax - xc0) / spacing - 1e-9)
-    j0, j1 = math.floor((yc0 - ymax) / spacing + 1e-9), math.ceil((yc0 - ymin) / spacing - 1e-9)
-    if i1 <= i0 or j1 <= j0:
-        raise UserError("the requested region does not overlap the site")
-    cols = np.arange(i0, i1 + 1) * (spacing / g.res)
-    rows = np.arange(j0, j1 + 1) * (spacing / g.res)
-    c_lo, c_hi = max(int(math.floor(cols[0])) - 4, 0), min(int(math.ceil(cols[-1])) + 5, g.width)
-    r_lo, r_hi = max(int(math.floor(rows[0])) - 4, 0), min(int(math.ceil(rows[-1])) + 5, g.height)
-    sub = raster.data[r_lo:r_hi, c_lo:c_hi].astype(np.float64)
-    nan = ~np.isfinite(sub)
-    z = np.full((len(rows), len(cols)), np.nan, np.float32)
-    if not nan.all():
-        sub = fill_nearest(sub)
-        ratio = spacing / g.res
-        if ratio > 1:
-            sub = ndimage.gaussian_filter(sub, sigma=0.5 * ratio, mode="nearest")
-        cc = np.clip(cols - c_lo, 0, sub.shape[1] - 1)
-        rr = np.clip(rows - r_lo, 0, sub.shape[0] - 1)
-        R, C = np.meshgrid(rr, cc, indexing="ij")
-        z = ndimage.map_coordinates(sub, [R, C], order=3 if ratio < 1 else 1, mode="nearest").astype(np.float32)
-        if nan.any():
-            z[ndimage.map_coordinates(nan.astype(np.float32), [R, C], order=1, mode="nearest") > 0] = np.nan
-    return HeightField(z, xc0 + i0 * spacing, yc0 - j0 * spacing, spacing)
-
-
-def albedo_fraction(data: np.ndarray) -> np.ndarray:
-    """Albedo raster -> reflectance 0..1 (integer images scaled by their type's maximum)."""
-    if data.dtype.kind in "ui":
-        return data.astype(np.float32) / np.float32(np.iinfo(data.dtype).max)
-    return np.clip(data.astype(np.float32), 0.0, 1.0)
-
-
-def texture_crop(raster: Raster, bounds, max_px: int = 4096) -> Texture:
-    """The albedo covering `bounds` (one pixel of margin), block-averaged if over `max_px` a side."""
-    g = raster.grid
-    xmin, ymin, xmax, ymax = bounds
-    c0 = max(int(math.floor((xmin - g.x0) / g.res)) - 1, 0)
-    c1 = min(int(math.ceil((xmax - g.x0) / g.res)) + 1, g.width)
-    r0 = max(int(math.floor((g.y0 - ymax) / g.res)) - 1, 0)
-    r1 = min(int(math.ceil((g.y0 - ymin) / g.res)) + 1, g.height)
-    data = albedo_fraction(raster.data[r0:r1, c0:c1])
-    k = max(1, math.ceil(max(data.shape) / max_px))
-    if k > 1:
-        h, w = data.shape[0] // k * k, data.shape[1] // k * k
-        data = data[:h, :w].reshape(h // k, k, w // k, k).mean(axis=(1, 3))
-    return Texture(data, g.x0 + c0 * g.res, g.y0 - r0 * g.res, g.res * k)
-
-
-def _block_reduce(a: np.ndarray, k: int, fn) -> np.ndarray:
-    h, w = -(-a.shape[0] // k) * k, -(-a.shape[1] // k) * k
-    p = np.full((h, w), np.nan, np.float32)
-    p[:a.shape[0], :a.shape[1]] = a
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN blocks stay NaN
-        return fn(p.reshape(h // k, k, w // k, k), axis=(1, 3))
-
-
-def to_gray(radiance: np.ndarray, bits: int = 8) -> tuple[np.ndarray, dict]:
-    """Linear radiance -> 8/16-bit image with auto exposure (a percentile of the frame to a fixed level)."""
-    if bits not in (8, 16):
-        raise UserError(f"--bits {bits}: images are 8 or 16 bits")
-    full = 2 ** bits - 1
-    gain = auto_gain(radiance)
-    img = np.clip(np.rint(np.nan_to_num(radiance) * (gain * full)), 0, full).astype(np.uint8 if bits == 8 else np.uint16)
-    return img, {"mode": "auto", "percentile": EXPOSURE_PERCENTILE, "level": EXPOSURE_LEVEL, "gain": gain,
-                 "bits": bits, "definition": "pixel / (2^bits - 1) = gain * radiance [W m^-2 sr^-1], linear"}
 
 
 # ---------------------------------------------------------------------------------------- renderer
@@ -430,78 +312,13 @@ def _window(g: Grid, b) -> tuple[slice, slice]:
             slice(max(int(c0), 0), max(int(math.ceil(c1)) + 1, 1)))
 
 
-# ------------------------------------------------------------------------------------------ writers
-
-_NAME_OK = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_.-")
-
-
-def check_name(name: str, what: str) -> str:
-    if not name or not set(name) <= _NAME_OK or name.startswith("."):
-        raise UserError(f"{what} {name!r}: use letters, digits, '_', '-' and '.' only")
-    return name
-
-
-def write_map(out: str | os.PathLike, name: str, renderer: SiteRenderer, sun: Sun, result: dict,
-              bits: int = 8, image: tuple[np.ndarray, dict] | None = None) -> list[Path]:
-    """maps/<name>.tif, <name>_depth.tif (product DTM), <name>_truth_depth.tif, <name>.json.
-    `image`: (pixels, exposure record) made from the radiance elsewhere (martian_cli.realism)."""
-    grid: Grid = result["grid"]
-    img, exposure = image or to_gray(result["radiance"], bits)
-    files = map_files(out, name)
-    paths = [files.image, files.depth, files.truth_depth, files.sidecar]
-    write_geotiff(paths[0], img, grid)
-    write_geotiff(paths[1], result["depth"], grid)
-    write_geotiff(paths[2], result["truth_depth"], grid)
-    lat, lon = grid.crs.to_latlon(*grid.center)
-    write_json(paths[3], {
-        "name": name, "site": renderer.site.name, "kind": "map",
-        "image": paths[0].name, "depth": paths[1].name, "truth_depth": paths[2].name,
-        "camera": {"model": "orthographic", "nadir": True, "north_up": True, "z_top": renderer.z_top},
-        "grid": grid.to_dict(), "resolution_m": grid.res, "center_latlon": [float(lat), float(lon)],
-        "z_top": renderer.z_top,
-        "depth_definition": "float32 metres below z_top: elevation = z_top - depth; NaN = no data",
-        "surfaces": {"image": renderer.layers["surface"], "depth": "dtm (product: what localization uses)",
-                     "truth_depth": f"{renderer.layers['surface']} (Blender Z pass; evaluation only)",
-                     "albedo": renderer.layers["albedo"]},
-        "sun": sun.to_dict(),
-        "render": {**renderer.render_meta(), "tile_px": result["tile_px"], "mesh_spacing_m": result["mesh_spacing_m"]},
-        "exposure": exposure,
-    })
-    return paths
-
-
-def write_observation(out: str | os.PathLike, obs_id: str, renderer: SiteRenderer, sun: Sun,
-                      cam: PinholeCamera, pose: Pose, result: dict, bits: int = 8,
-                      image: tuple[np.ndarray, dict] | None = None) -> list[Path]:
-    """queries/<id>.png, <id>_depth.npz (key 'depth'), <id>.json; `image` as in write_map."""
-    import cv2
-
-    img, exposure = image or to_gray(result["radiance"], bits)
-    files = query_files(out, obs_id)
-    paths = [files.image, files.depth, files.sidecar]
-    ok, png = cv2.imencode(".png", img)
-    if not ok:
-        raise RuntimeError("PNG encoding failed")
-    with atomic_path(paths[0]) as tmp:
-        tmp.write_bytes(png.tobytes())
-    with atomic_path(paths[1]) as tmp, open(tmp, "wb") as fh:
-        np.savez_compressed(fh, depth=result["depth"].astype(np.float32))
-    crs = renderer.surface.grid.crs
-    lat, lon = crs.to_latlon(pose.center_world[0], pose.center_world[1])
-    write_json(paths[2], {
-        "id": obs_id, "site": renderer.site.name, "kind": "observation",
-        "image": paths[0].name, "depth": paths[1].name,
-        "camera": cam.to_dict(),
-        "R_world_from_cam": np.asarray(pose.R_world_from_cam).tolist(),
-        "center_world": [float(v) for v in pose.center_world],
-        "altitude_agl": pose.altitude_agl, "ground_elevation": pose.ground_elevation, **pose.attitude,
-        "center_latlon": [float(lat), float(lon)], "crs": crs.to_dict(),
-        "depth_definition": "float32 metres along the optical axis (OpenCV camera z); NaN = no surface",
-        "sun": sun.to_dict(),
-        "render": {**renderer.render_meta(), "mesh_spacing_m": result["mesh_spacing_m"]},
-        "exposure": exposure,
-    })
-    return paths
+def _block_reduce(a: np.ndarray, k: int, fn) -> np.ndarray:
+    h, w = -(-a.shape[0] // k) * k, -(-a.shape[1] // k) * k
+    p = np.full((h, w), np.nan, np.float32)
+    p[:a.shape[0], :a.shape[1]] = a
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN blocks stay NaN
+        return fn(p.reshape(h // k, k, w // k, k), axis=(1, 3))
 
 
 # ------------------------------------------------------------------------------------ one-shot render

@@ -23,7 +23,7 @@ from martian_cli.fileio import write_json
 from martian_cli.frames import MARTIAN_CAMERA, Grid, MarsCRS, camera_from_dict, rotation_from_ypr
 from martian_cli.geotiff import read_grid, write_geotiff
 from martian_cli.site import resample_to, sample_bilinear
-from martian_cli.synth import ORTHO_DN_PER_ALBEDO
+from martian_cli.synth_products import ORTHO_DN_PER_ALBEDO
 from mbl.acceptance import FEATURES, threshold
 from mbl.cache import FeatureCache
 from mbl.cli import app

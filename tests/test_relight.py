@@ -20,7 +20,8 @@ from martian_cli.relight import relight
 from martian_cli.relight_config import NAIVE, STEPS, RelightConfig
 from martian_cli.shading import cast_shadows, hillshade, shade
 from martian_cli.site import resample_to
-from martian_cli.synth import BAKE_SKY, ORTHO_DN_PER_ALBEDO, synth_site
+from martian_cli.synth import BAKE_SKY, synth_site
+from martian_cli.synth_products import ORTHO_DN_PER_ALBEDO
 from mbl.cli import app
 
 MAP_SUN = (20.0, 45.0)

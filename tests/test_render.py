@@ -19,12 +19,10 @@ from martian_cli.render import (
     MapRequest,
     ObservationRequest,
     SiteRenderer,
-    coarser_spacing,
     make_sun,
-    mesh_spacing,
     render,
-    sample_lattice,
 )
+from martian_cli.render_terrain import coarser_spacing, mesh_spacing, sample_lattice
 from martian_cli.site import sample_bilinear, sample_pixels
 from martian_cli.site_folder import write_site
 from mbl.cli import app

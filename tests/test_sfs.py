@@ -20,7 +20,8 @@ from martian_cli.sfs import SfsConfig, _fill_holes, solve_tile
 from martian_cli.sfs_files import refine
 from martian_cli.shading import cast_shadows, hillshade, shade
 from martian_cli.site import resample_to
-from martian_cli.synth import DTM_SMOOTH_SIGMA_M, synth_site
+from martian_cli.synth import synth_site
+from martian_cli.synth_products import DTM_SMOOTH_SIGMA_M
 from mbl.cli import app
 
 RES = 0.25

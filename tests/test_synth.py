@@ -14,12 +14,8 @@ from martian_cli.frames import MARS_RADIUS_M
 from martian_cli.geotiff import read_grid
 from martian_cli.shading import shade
 from martian_cli.site import default_site, load_site
-from martian_cli.synth import (
-    DTM_NOISE_RMS_M,
-    ORTHO_DN_PER_ALBEDO,
-    smooth_to_dtm,
-    synth_site,
-)
+from martian_cli.synth import synth_site
+from martian_cli.synth_products import DTM_NOISE_RMS_M, ORTHO_DN_PER_ALBEDO, smooth_to_dtm
 
 SUN = (30.0, 250.0)
 

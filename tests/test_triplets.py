@@ -322,7 +322,8 @@ def real_renders(tiny_site, tmp_path_factory):
     """Blender renders of the tiny site: a map under the queries' sun, one under the opposite sun,
     two rotated queries."""
     from martian_cli.blender import RenderSettings
-    from martian_cli.render import SiteRenderer, write_map, write_observation
+    from martian_cli.render import SiteRenderer
+    from martian_cli.render_files import write_map, write_observation
     from martian_cli.sun import Sun
 
     out = tmp_path_factory.mktemp("real")

@@ -39,7 +39,8 @@ from martian_cli.relight import relight
 from martian_cli.relight_config import NAIVE, STEPS, RelightConfig
 from martian_cli.shading import cast_shadows, hillshade, shade
 from martian_cli.site import load_site, resample_to
-from martian_cli.synth import BAKE_SKY, ORTHO_DN_PER_ALBEDO, synth_site
+from martian_cli.synth import BAKE_SKY, synth_site
+from martian_cli.synth_products import ORTHO_DN_PER_ALBEDO
 
 ROOT = Path(__file__).resolve().parents[2]  # the checkout: results are committed under docs/results/
 

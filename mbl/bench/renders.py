@@ -124,7 +124,7 @@ class BenchRenders:
                show_progress: bool = True) -> int:
         """Render whichever of these maps and queries are not complete yet; returns how many were made."""
         from martian_cli.progress import progress_bar
-        from martian_cli.render import write_map, write_observation
+        from martian_cli.render_files import write_map, write_observation
 
         manifest = Manifest(self.folder, label, meta={"render": self.spec})
         done = set(manifest.merge()["items"]) if (self.folder / "manifest.d").exists() else set()

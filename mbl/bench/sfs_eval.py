@@ -33,7 +33,7 @@ from martian_cli.geotiff import read_geotiff, read_grid
 from martian_cli.layout import sidecar_of, site_file
 from martian_cli.shading import cast_shadows, hillshade
 from martian_cli.site import resample_to
-from martian_cli.synth import DTM_SMOOTH_SIGMA_M
+from martian_cli.synth_products import DTM_SMOOTH_SIGMA_M
 
 ROOT = Path(__file__).resolve().parents[2]  # the checkout: results and pictures are committed under docs/
 

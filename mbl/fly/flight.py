@@ -29,7 +29,8 @@ from martian_cli.frames import MARTIAN_CAMERA, Grid, PinholeCamera
 from martian_cli.geotiff import read_grid
 from martian_cli.layout import MapFiles, map_files, query_files
 from martian_cli.progress import progress_bar
-from martian_cli.render import MapRequest, SiteRenderer, check_elevation, make_sun, write_map, write_observation
+from martian_cli.render import MapRequest, SiteRenderer, check_elevation, make_sun
+from martian_cli.render_files import write_map, write_observation
 from martian_cli.site import Site, load_site, sample_bilinear
 from martian_cli.sun import Sun, sun_for
 from mbl.gravity_pnp import imu_tilt_reading
