@@ -2,7 +2,7 @@
 # Rebuild the shipped Geo-LoFTR / LoFTR weights (issue 12) with one command. Every step resumes where it
 # stopped (sites are kept, renders and triplets skip what their manifests list, training takes --resume).
 #   sites | renders | triplets | train | ship | all (default: all, in that order); relit: the relit pair, tuned: it
-#   continued with the ALIKED blocks trained (docs/models.md)
+#   continued with the ALIKED blocks trained, oracle: the tuned Geo-LoFTR with true-surface depth (docs/models.md)
 # Override from the environment: OUT (work folder), JOBS (parallel shards, default 2), STEPS (stage 3).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -97,6 +97,12 @@ if [ "$STAGE" = tuned ]; then  # the relit pair continued with ALIKED's pretrain
   OUT_T=$T train loftr aliked-tuned "$R/loftr-tuned" --init "$R/loftr-relit/last.pt" --steps "$STEPS" --lr 1e-4 \
     --backbone-lr-scale 0.3 --warmup 10 --val-every 50 --ckpt-every 25 &
   wait
+fi
+if [ "$STAGE" = oracle ]; then  # the tuned Geo-LoFTR's run with the true surface as its depth: what a perfect DTM
+  # would buy (an oracle, never shipped; docs/models.md). Session 8: stopped at step 200, the tuned pair's step
+  OUT_T=$OUT/triplets-relit train geoloftr aliked-tuned "$R/geoloftr-oracle" --init "$R/geoloftr-relit/last.pt" \
+    --steps 400 --stop-at 200 --lr 1e-4 --backbone-lr-scale 0.3 --geo-lr-scale 10 --gate-lr 0.01 --warmup 10 \
+    --depth-input truth
 fi
 if want ship; then  # model only: the stage-2 pair at its step 300 (stage 3 did not beat it: docs/models.md), and
   # for map windows relit to the query's sun the tuned pair at its best validation (step 200 of both; after
