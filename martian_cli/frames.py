@@ -121,6 +121,11 @@ def sun_direction(el_deg: float, az_deg: float) -> np.ndarray:
     return np.array([math.sin(az) * math.cos(el), math.cos(az) * math.cos(el), math.sin(el)])
 
 
+def sun_angle_deg(a: tuple[float, float], b: tuple[float, float]) -> float:
+    """Angle between the directions of two suns (elevation, compass azimuth), degrees."""
+    return math.degrees(math.acos(float(np.clip(np.dot(sun_direction(*a), sun_direction(*b)), -1.0, 1.0))))
+
+
 def paper_to_compass_az(az_paper_deg: float) -> float:
     """The paper's renderer measures azimuth counterclockwise from east: compass = 90 - paper."""
     return (90.0 - az_paper_deg) % 360.0

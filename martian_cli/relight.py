@@ -38,7 +38,7 @@ import numpy as np
 
 from .errors import UserError
 from .filters import fill_nearest, gaussian_blur
-from .frames import sun_direction
+from .frames import sun_angle_deg
 from .relight_config import HF_REACH, RelightConfig
 from .relight_dtm_side import _block_mean, _dtm_fields, _upsample
 from .relight_map_side import _hf_filter_params, _hf_relight, _shadow_threshold, _unshadow
@@ -89,7 +89,7 @@ def relight(map_img: np.ndarray, dtm_on_map_grid: np.ndarray, res_m: float, map_
     Lc = _block_mean(img, f, log_img) if cfg.shadows else None
     # near-identical suns: the map's own shadows are still right (and relighting to the map's sun is
     # the identity); the shadow step fades in as the suns part
-    keep = math.exp(-(_sun_angle_deg(map_sun, target_sun) / cfg.shadow_keep_deg) ** 2)
+    keep = math.exp(-(sun_angle_deg(map_sun, target_sun) / cfg.shadow_keep_deg) ** 2)
     fields = _dtm_fields(z, hole, Lc, res, map_sun, target_sun, cfg, f, keep)
 
     # map side, in tiles with a halo wide enough for the split's blur and the spectral filter
@@ -144,11 +144,6 @@ def relight(map_img: np.ndarray, dtm_on_map_grid: np.ndarray, res_m: float, map_
     if is_int:
         return np.clip(np.round(np.nan_to_num(relit)), 0, np.iinfo(img.dtype).max).astype(img.dtype), confidence
     return relit.astype(np.float32), confidence
-
-
-def _sun_angle_deg(a, b) -> float:
-    """Angle between two sun directions, degrees."""
-    return math.degrees(math.acos(float(np.clip(np.dot(sun_direction(*a), sun_direction(*b)), -1.0, 1.0))))
 
 
 def _sample_tiles(h: int, w: int, size: int) -> list[tuple[int, int]]:

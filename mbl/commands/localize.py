@@ -120,8 +120,7 @@ def register(app: typer.Typer) -> None:
                           f"{result['runtime_s']['total']:.1f} s", highlight=False, soft_wrap=True)
         else:
             console.print(f"failed: {result['reason']}", highlight=False, soft_wrap=True)
-            hint = None if relight else moved_sun_hint(query, map_path, result, sun if sun is not None else when or None,
-                                                       parse_sun(map_sun, "--map-sun", az_convention))
+            hint = None if relight else moved_sun_hint(query, map_path, result)
             if hint:
                 console.print(hint, highlight=False, soft_wrap=True)
 
@@ -129,13 +128,13 @@ def register(app: typer.Typer) -> None:
 MOVED_SUN_DEG = 15.0  # a sun this far from the map's changes the shadows enough to fail a plain match
 
 
-def moved_sun_hint(query: Path, map_path: Path, result: dict, query_sun, map_sun) -> str | None:
+def moved_sun_hint(query: Path, map_path: Path, result: dict) -> str | None:
     """For a pose that failed without --relight while the flight's sun is far from the map's (both known
-    from metadata or the options): what the suns were and what to try."""
+    from their metadata: without --relight no sun may be given): what the suns were and what to try."""
     from mbl.localize.inputs import sun_change
     from mbl.matchers import MOVED_SUN_MATCHER
 
-    change = sun_change(map_path, query, query_sun, map_sun)
+    change = sun_change(map_path, query)
     if change is None or change[2] < MOVED_SUN_DEG:
         return None
     (me, ma), (qe, qa), angle = change

@@ -14,7 +14,7 @@ import numpy as np
 from geoloftr.preprocess import image_bits, to_uint8
 from martian_cli.errors import UserError
 from martian_cli.fileio import check_outputs, check_writable, read_json, read_user_json
-from martian_cli.frames import Grid, PinholeCamera, camera_from_dict
+from martian_cli.frames import Grid, PinholeCamera, camera_from_dict, sun_angle_deg
 from martian_cli.geotiff import read_grid
 from martian_cli.layout import MapFiles, sidecar_of
 from martian_cli.map_sun import required_map_sun
@@ -171,18 +171,16 @@ def resolve_query_sun(query_sun, query_path: str | os.PathLike | None, grid: Gri
     raise UserError(f"relighting needs the flight's sun: give --query-sun EL,AZ, --utc, or --date with --lmst{where}")
 
 
-def sun_change(map_path: str | os.PathLike, query_path: str | os.PathLike | None, query_sun=None,
-               map_sun=None) -> tuple[tuple[float, float], tuple[float, float], float] | None:
-    """The map's sun, the flight's sun and the angle between their directions (degrees), where both are
-    known (as `relight_suns` would find them); None where either is not."""
+def sun_change(map_path: str | os.PathLike, query_path: str | os.PathLike
+               ) -> tuple[tuple[float, float], tuple[float, float], float] | None:
+    """The map's sun, the flight's sun and the angle between their directions (degrees), where both
+    files' metadata record one (as `relight_suns` would find them); None where either does not."""
     try:
-        msun, _ = resolve_map_sun(map_path, map_sun)
-        qsun, _ = resolve_query_sun(query_sun, query_path, read_grid(map_path) if isinstance(query_sun, dict) else None)
+        msun, _ = resolve_map_sun(map_path)
+        qsun, _ = resolve_query_sun(None, query_path, None)
     except UserError:
         return None
-    (e0, a0), (e1, a1) = (np.radians(s) for s in (msun, qsun))
-    cos = math.sin(e0) * math.sin(e1) + math.cos(e0) * math.cos(e1) * math.cos(a0 - a1)
-    return msun, qsun, math.degrees(math.acos(max(-1.0, min(1.0, cos))))
+    return msun, qsun, sun_angle_deg(msun, qsun)
 
 
 def _sun_from_time(when: dict, grid: Grid) -> tuple[tuple[float, float], dict]:
