@@ -167,7 +167,7 @@ def _model(kind: str, config: str, weights: str | None, device):
     if weights is not None:
         from mbl.matchers.loftr import load_matcher_model
 
-        model = load_matcher_model(kind, Path(weights))
+        model, _ = load_matcher_model(kind, Path(weights))
     else:
         import torch
 

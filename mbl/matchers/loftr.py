@@ -31,13 +31,12 @@ def _sha256(path: Path) -> str:
 
 
 @functools.cache
-def _markers(path: Path, mtime_ns: int) -> tuple[str, str, str]:
-    """(model kind, map input, depth input) of our checkpoint, read once per file version (a read is a
-    full torch.load)."""
-    from geoloftr.checkpoints import checkpoint_depth_input, checkpoint_map_input, read_checkpoint
+def _model_and_input(path: Path, mtime_ns: int) -> tuple[str, str]:
+    """(model kind, map input) of a checkpoint, read once per file version (a read is a full torch.load)."""
+    from geoloftr.checkpoints import checkpoint_map_input, read_checkpoint
 
     ckpt = read_checkpoint(path)
-    return ckpt["model"], checkpoint_map_input(ckpt), checkpoint_depth_input(ckpt)
+    return ckpt["model"], checkpoint_map_input(ckpt)
 
 
 def shipped_checkpoint(kind: str, relit: bool = False) -> Path | None:
@@ -47,17 +46,18 @@ def shipped_checkpoint(kind: str, relit: bool = False) -> Path | None:
 
     found = {}
     for path in shipped_weights():
-        model, map_input, _ = _markers(path, path.stat().st_mtime_ns)
+        model, map_input = _model_and_input(path, path.stat().st_mtime_ns)
         if model == kind:
             found.setdefault(map_input, path)
     return found.get("relit" if relit else "plain") or found.get("plain")
 
 
 def load_matcher_model(kind: str, path: Path):
-    """Our checkpoint (with its own config), or a public LoFTR / Geo-LoFTR release (the `full` config)."""
+    """Our checkpoint (with its own config), or a public LoFTR / Geo-LoFTR release (the `full` config); and
+    the depth input its weights were trained on (`train --depth-input`; public releases: the product's)."""
     import torch
 
-    from geoloftr.checkpoints import FORMAT, load_model, load_weights, state_dict_from_file
+    from geoloftr.checkpoints import FORMAT, checkpoint_depth_input, load_model, load_weights, state_dict_from_file
     from geoloftr.config import get_config
     from geoloftr.model import build_model
 
@@ -66,10 +66,10 @@ def load_matcher_model(kind: str, path: Path):
     except Exception:  # not ours: state_dict_from_file below says what is wrong with the file
         ckpt = None
     if isinstance(ckpt, dict) and ckpt.get("format") == FORMAT:
-        return load_model(path, kind)
+        return load_model(path, kind), checkpoint_depth_input(ckpt)
     model = build_model(kind, get_config("full"), pretrained=False)
     load_weights(model, state_dict_from_file(path), allow_loftr_init=False)
-    return model.eval()
+    return model.eval(), "product"
 
 
 class LoftrMatcher(Matcher):
@@ -92,11 +92,8 @@ class LoftrMatcher(Matcher):
             raise UserError(f"no shipped {kind} weights (geoloftr/weights/*.pt); pass --weights CHECKPOINT "
                             "or use --matcher sift")
         self.device = device or torch_device()
-        self.model = load_matcher_model(kind, path).to(self.device)
-        try:
-            self.depth_input = _markers(path, path.stat().st_mtime_ns)[2]
-        except UserError:  # a public release: trained on a product DTM's depth
-            self.depth_input = "product"
+        model, self.depth_input = load_matcher_model(kind, path)
+        self.model = model.to(self.device)
         self.weights = str(path)
         self._sha = _sha256(path)
         self._torch = torch
