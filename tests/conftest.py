@@ -1,9 +1,10 @@
-"""Shared fixtures: a tiny synthetic site (made once per test session) and an isolated cache."""
+"""Shared fixtures: a tiny synthetic site (made once per test session), a query of it, an isolated cache."""
 
 from __future__ import annotations
 
 import pytest
 import torch
+from synthetic_query import make_scene
 
 from martian_cli.synth import synth_site
 
@@ -18,6 +19,12 @@ def tiny_site(tmp_path_factory):
     Shared by the whole session: read it, never write into it.
     """
     return synth_site(tmp_path_factory.mktemp("tiny_site"), seed=7, size_m=128.0)
+
+
+@pytest.fixture(scope="module")
+def scene(tiny_site, tmp_path_factory):
+    """The tiny site and a synthetic query 40 m above it (`synthetic_query.make_scene`), per test module."""
+    return make_scene(tiny_site, tmp_path_factory.mktemp("loc"))
 
 
 @pytest.fixture

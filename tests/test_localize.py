@@ -1,33 +1,28 @@
-"""`mbl.localize` and `mars-mbl localize` on a synthetic site: accuracy, outputs, failures, bad input.
-
-The query is made without Blender: rays of a pinhole camera are cast onto the site's true surface and
-the true albedo is read where they land. The localizer sees only the products (ortho + product DTM).
+"""`mbl.localize` and `mars-mbl localize` on a synthetic site: accuracy, outputs, failures, the cache and
+`--config` (bad input and faults: test_localize_inputs.py). The query is made without Blender
+(`synthetic_query`); the localizer sees only the products (ortho + product DTM).
 """
 
 from __future__ import annotations
 
 import json
-import os
 import sys
 from pathlib import Path
-from types import SimpleNamespace
 
 import cv2
 import numpy as np
 import pytest
-import tifffile
+from synthetic_query import rotation_error_deg
 from typer.testing import CliRunner
 
 from martian_cli.errors import UserError
 from martian_cli.fileio import write_json
 from martian_cli.frames import MARTIAN_CAMERA, Grid, MarsCRS, camera_from_dict, rotation_from_ypr
 from martian_cli.geotiff import read_grid, write_geotiff
-from martian_cli.site import resample_to, sample_bilinear
-from martian_cli.synth_products import ORTHO_DN_PER_ALBEDO
-from mbl.acceptance import FEATURES, threshold
+from martian_cli.site import resample_to
+from mbl.acceptance import threshold
 from mbl.cache import FeatureCache
 from mbl.cli import app
-from mbl.geometry import intersect_terrain
 from mbl.localize import LocalizeConfig, localize
 from mbl.localize.pose import select_confident
 from mbl.localize.query import prepare_query, query_valid_mask
@@ -36,40 +31,6 @@ from mbl.search import Window
 
 runner = CliRunner()
 
-
-
-def rotation_error_deg(Ra, Rb) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(np.asarray(Ra).T @ Rb) - 1) / 2, -1, 1))))
-
-
-def render_query(site, cam, R, C) -> np.ndarray:
-    """A nadir-ish view of the site's truth: ray-cast the surface, read the albedo as ortho DN."""
-    surface, albedo = site.read("truth_surface"), site.read("truth_albedo")
-    u, v = np.meshgrid(np.arange(cam.width), np.arange(cam.height))
-    pts = intersect_terrain(cam, R, C, np.stack([u.ravel(), v.ravel()], 1), surface)
-    col, row = albedo.grid.world_to_pixel(pts[:, 0], pts[:, 1])
-    maps = [np.nan_to_num(a, nan=-10.0).reshape(cam.height, cam.width).astype(np.float32) for a in (col, row)]
-    img = cv2.remap(albedo.data.astype(np.float32), maps[0], maps[1], cv2.INTER_LINEAR, borderValue=0.0)
-    return np.clip(np.round(img * ORTHO_DN_PER_ALBEDO), 0, 255).astype(np.uint8)
-
-
-@pytest.fixture(scope="module")
-def scene(tiny_site, tmp_path_factory):
-    """The shared 128 m synthetic site and a query 40 m above it, heading 20 deg, slightly tilted."""
-    folder = tmp_path_factory.mktemp("loc")
-    site = tiny_site
-    cam = MARTIAN_CAMERA
-    gx, gy = read_grid(site.path("ortho")).center
-    x, y = gx + 3.0, gy + 2.0
-    C = np.array([x, y, float(sample_bilinear(site.read("truth_surface"), x, y)) + 40.0])
-    R = rotation_from_ypr(20.0, 4.0, -3.0)
-    query = folder / "q.png"
-    cv2.imwrite(str(query), render_query(site, cam, R, C))
-    # the renderer's sidecar shape: the camera block beside the pose
-    write_json(folder / "q.json", {"camera": cam.to_dict(), "R_world_from_cam": R.tolist(),
-                                   "center_world": C.tolist()})
-    return SimpleNamespace(folder=folder, site=site, query=query, map=site.path("ortho"), dtm=site.path("dtm"),
-                           cam=cam, R=R, C=C, prior=f"{x + 20.0},{y - 15.0}")
 
 
 def assert_localized(result, scene, tol_m=2.0, tol_deg=1.0):
@@ -298,65 +259,6 @@ def test_a_blender_render_is_localized_within_2m(tiny_site, tmp_path):
     assert np.linalg.norm(np.array(r["center_world"]) - truth["center_world"]) < 2.0
 
 
-# ------------------------------------------------------------------------------------ bad input
-
-
-def _bad_inputs(scene, tmp):
-    """name -> (CLI arguments after `localize`, text the one-line error must contain)."""
-    q, m, d, cam = str(scene.query), str(scene.map), str(scene.dtm), str(scene.folder / "q.json")
-    (tmp / "text.png").write_text("not an image")
-    tifffile.imwrite(tmp / "plain.tif", np.zeros((64, 64), np.uint8))
-    write_json(tmp / "nointr.json", {"model": "pinhole", "width": 640})
-    write_json(tmp / "wrong_size.json", {**scene.cam.to_dict(), "width": 320})
-    g = read_grid(scene.dtm)
-    write_geotiff(tmp / "crs.tif", np.zeros(g.shape, np.float32),
-                  Grid(g.x0, g.y0, g.res, g.width, g.height, MarsCRS(lat_ts_deg=-30.0)))
-    write_geotiff(tmp / "far.tif", np.zeros((20, 20), np.float32), Grid(g.x0 + 5000, g.y0, 1.0, 20, 20, g.crs))
-    cv2.imwrite(str(tmp / "small.png"), np.full((48, 48), 100, np.uint8))
-    cv2.imwrite(str(tmp / "alone.png"), cv2.imread(q))  # no alone.json beside it
-    write_json(tmp / "small.json", {"model": "pinhole", "width": 48, "height": 48, "fx": 20, "fy": 20,
-                                    "cx": 23.5, "cy": 23.5})
-    return {
-        "missing query": ([str(tmp / "nope.png"), "--map", m, "--dtm", d], "no such query image"),
-        "unreadable query": ([str(tmp / "text.png"), "--map", m, "--dtm", d, "--camera", cam], "not a readable image"),
-        "missing map": ([q, "--map", str(tmp / "nope.tif"), "--dtm", d], "no such file"),
-        "no georeferencing": ([q, "--map", str(tmp / "plain.tif"), "--dtm", d], "no georeferencing"),
-        "no camera": ([str(tmp / "alone.png"), "--map", m, "--dtm", d], "pass --camera"),
-        "no intrinsics": ([q, "--map", m, "--dtm", d, "--camera", str(tmp / "nointr.json")], "no camera intrinsics"),
-        "camera size": ([q, "--map", m, "--dtm", d, "--camera", str(tmp / "wrong_size.json")], "the camera is 320x480"),
-        "dtm crs": ([q, "--map", m, "--dtm", str(tmp / "crs.tif")], "another CRS"),
-        "dtm coverage": ([q, "--map", m, "--dtm", str(tmp / "far.tif")], "does not cover"),
-        "small query": ([str(tmp / "small.png"), "--map", m, "--dtm", d], "at least 64 px"),
-        "prior outside": ([q, "--map", m, "--dtm", d, "--prior", "1e6,0"], "outside the map"),
-        "prior syntax": ([q, "--map", m, "--dtm", d, "--prior", "1,2,3,4"], "expected 2 or 3"),
-        "no elevation": ([q, "--map", m], "pass --dtm"),
-        "unknown matcher": ([q, "--map", m, "--dtm", d, "--matcher", "orb"], "unknown matcher"),
-        "tilt prior nan": ([q, "--map", m, "--dtm", d, "--tilt-prior", "nan,0"], "--tilt-prior nan,0: expected PITCH,ROLL"),
-        "tilt prior up": ([q, "--map", m, "--dtm", d, "--tilt-prior", "95,0"], "within (-90, 90)"),
-        "tilt prior count": ([q, "--map", m, "--dtm", d, "--tilt-prior", "1"], "expected 2 comma-separated"),
-        "tilt sigma": ([q, "--map", m, "--dtm", d, "--tilt-prior", "0,0", "--tilt-sigma", "0"], "positive number"),
-        "tilt sigma alone": ([q, "--map", m, "--dtm", d, "--tilt-sigma", "0.2"], "give the attitude too"),
-    }
-
-
-BAD = ["missing query", "unreadable query", "missing map", "no georeferencing", "no camera", "no intrinsics",
-       "camera size", "dtm crs", "dtm coverage", "small query", "prior outside", "prior syntax", "no elevation",
-       "unknown matcher", "tilt prior nan", "tilt prior up", "tilt prior count", "tilt sigma",
-       "tilt sigma alone"]
-
-
-@pytest.mark.parametrize("case", BAD)
-def test_bad_input_is_one_line_and_exit_2(scene, tmp_path, case):
-    args, text = _bad_inputs(scene, tmp_path)[case]
-    out = tmp_path / "pose.json"
-    res = runner.invoke(app, ["localize", *args, "--out", str(out)])
-    assert res.exit_code == 2, res.output
-    message = res.output.strip()
-    assert "\n" not in message and "Traceback" not in message
-    assert message.startswith("error:") and text in message, message
-    assert not out.exists()  # nothing half-written
-
-
 # ---------------------------------------------------------------------------------- small parts
 
 
@@ -410,160 +312,6 @@ def test_python_api_is_exported():
 
     assert callable(mbl.localize) and Path(mbl.__file__).parent.name == "mbl"
     assert LocalizeConfig().window_width_px == 1024 and LocalizeConfig().search_size_m == 1000.0
-
-
-# ------------------------------------------------------------------------ outputs vs inputs (issue 14)
-
-
-@pytest.fixture
-def own_scene(scene, tmp_path):
-    """Copies of the map (with a sidecar), DTM and query (with its sidecar): a test may try to overwrite them."""
-    import shutil
-
-    for name, src in (("map.tif", scene.map), ("dtm.tif", scene.dtm), ("q.png", scene.query),
-                      ("q.json", scene.folder / "q.json")):
-        shutil.copy(src, tmp_path / name)
-    write_json(tmp_path / "map.json", {"note": "the map's sidecar"})
-    return tmp_path
-
-
-@pytest.mark.parametrize("target", ["map.tif", "map.json", "q.json", "q.png", "dtm.tif"])
-def test_out_that_is_an_input_or_its_sidecar_is_refused(scene, own_scene, target):
-    d = own_scene
-    before = (d / target).read_bytes()
-    res = runner.invoke(app, ["localize", str(d / "q.png"), "--map", str(d / "map.tif"), "--dtm", str(d / "dtm.tif"),
-                              "--prior", scene.prior, "--search-size", "60", "--matcher", "sift",
-                              "--out", str(d / target)])
-    assert res.exit_code == 2, res.output
-    message = res.output.strip()
-    assert "\n" not in message and "--out" in message and "overwrite" in message, message
-    assert (d / target).read_bytes() == before
-
-
-def test_viz_that_is_the_out_or_an_input_is_refused(scene, own_scene):
-    d = own_scene
-    base = ["localize", str(d / "q.png"), "--map", str(d / "map.tif"), "--dtm", str(d / "dtm.tif")]
-    res = runner.invoke(app, [*base, "--viz", str(d / "q.png")])
-    assert res.exit_code == 2 and "--viz" in res.output and "overwrite" in res.output, res.output
-    res = runner.invoke(app, [*base, "--out", str(d / "a.json"), "--viz", str(d / "a.json")])
-    assert res.exit_code == 2 and "different paths" in res.output, res.output
-    assert not (d / "a.json").exists()
-
-
-@pytest.mark.parametrize("case", ["out folder", "out under a file", "viz folder", "read-only"])
-def test_unwritable_out_or_viz_fails_before_the_work(scene, tmp_path, monkeypatch, case):
-    (tmp_path / "afile").write_text("x")
-    (tmp_path / "ro").mkdir()
-    opts = {"out folder": ["--out", str(tmp_path)],
-            "out under a file": ["--out", str(tmp_path / "afile" / "pose.json")],
-            "viz folder": ["--viz", str(tmp_path)],
-            "read-only": ["--out", str(tmp_path / "ro" / "pose.json")]}[case]
-    if case == "read-only":  # root ignores permission bits: stand in for a read-only folder
-        real = os.access
-        monkeypatch.setattr(os, "access", lambda p, mode, **k: Path(p) != tmp_path / "ro" and real(p, mode, **k))
-    import sys
-
-    monkeypatch.setattr(sys.modules["mbl.localize"], "make_matcher", lambda *a, **k: pytest.fail("the work started before the check"))
-    res = runner.invoke(app, ["localize", str(scene.query), "--map", str(scene.map), "--dtm", str(scene.dtm), *opts])
-    assert res.exit_code == 2, res.output
-    message = res.output.strip()
-    assert "\n" not in message and opts[0] in message, message
-    assert not (tmp_path / "ro" / "pose.json").exists()
-
-
-@pytest.mark.parametrize("value", ["nan", "inf", "-inf"])
-def test_non_finite_yaw_prior_is_refused(scene, value):
-    res = runner.invoke(app, ["localize", str(scene.query), "--map", str(scene.map), "--dtm", str(scene.dtm),
-                              "--yaw-prior", value])
-    assert res.exit_code == 2 and "--yaw-prior" in res.output and "finite" in res.output, res.output
-
-
-@pytest.mark.parametrize("damaged", ["m.tif", "m_depth.tif"])
-def test_a_truncated_map_or_depth_is_one_line_naming_the_file(scene, tmp_path, damaged):
-    ortho = scene.site.ortho()
-    z_top = float(np.ceil(np.nanmax(scene.site.dtm().data) + 1.0))
-    write_geotiff(tmp_path / "m.tif", ortho.data, ortho.grid)
-    write_geotiff(tmp_path / "m_depth.tif", z_top - resample_to(scene.site.dtm(), ortho.grid), ortho.grid)
-    write_json(tmp_path / "m.json", {"z_top": z_top})
-    raw = (tmp_path / damaged).read_bytes()
-    (tmp_path / damaged).write_bytes(raw[:len(raw) // 2])
-    out = tmp_path / "pose.json"
-    res = runner.invoke(app, ["localize", str(scene.query), "--map", str(tmp_path / "m.tif"), "--matcher", "sift",
-                              "--out", str(out)])
-    assert res.exit_code == 2, res.output
-    message = res.output.strip()
-    assert "\n" not in message and str(tmp_path / damaged) in message and "truncated" in message, message
-    assert not out.exists()
-
-
-@pytest.mark.parametrize("damage", ["truncated", "empty", "not a zip"])
-def test_a_damaged_feature_cache_entry_is_a_miss_and_is_rewritten(tmp_path, damage):
-    grid = Grid(0.0, 0.0, 0.25, 64, 64)
-    path = write_geotiff(tmp_path / "m.tif", np.zeros((64, 64), np.uint8), grid)
-    cache = FeatureCache(tmp_path / "c")
-    ns = cache.namespace(path, make_matcher("sift"), 640)
-    w = Window(0, 0, 32, 24)
-    feats = {"kpts": np.arange(600, dtype=np.float32).reshape(300, 2), "desc": np.ones((300, 128), np.float32)}
-    cache.put(ns, w, feats)
-    entry = next((tmp_path / "c" / ns).glob("*.npz"))
-    raw = entry.read_bytes()
-    entry.write_bytes({"truncated": raw[:len(raw) // 2], "empty": b"", "not a zip": b"hello" * 100}[damage])
-    fresh = FeatureCache(tmp_path / "c")
-    assert fresh.get(ns, w) is None and fresh.misses == 1
-    fresh.put(ns, w, feats)
-    got = FeatureCache(tmp_path / "c").get(ns, w)
-    assert got is not None and np.array_equal(got["desc"], feats["desc"])
-
-
-def test_a_damaged_relit_cache_entry_is_a_miss(tmp_path):
-    grid = Grid(0.0, 0.0, 0.25, 64, 64)
-    cache = FeatureCache(tmp_path / "c")
-    key = {"map": "m", "n": 1}
-    image = np.random.default_rng(0).random((64, 64)).astype(np.float32)
-    cache.put_relit(key, image, grid)
-    tif = next((tmp_path / "c" / "relit").glob("*.tif"))
-    tif.write_bytes(tif.read_bytes()[:200])
-    assert FeatureCache(tmp_path / "c").get_relit(key) is None
-    cache = FeatureCache(tmp_path / "c")
-    cache.put_relit(key, image, grid)
-    assert np.array_equal(FeatureCache(tmp_path / "c").get_relit(key), image)
-
-
-def test_an_8_bit_dtm_is_refused(scene, tmp_path):
-    dtm = scene.site.dtm()
-    write_geotiff(tmp_path / "dtm8.tif", np.clip(dtm.data - np.nanmin(dtm.data), 0, 255).astype(np.uint8), dtm.grid)
-    out = tmp_path / "pose.json"
-    res = runner.invoke(app, ["localize", str(scene.query), "--map", str(scene.map), "--dtm", str(tmp_path / "dtm8.tif"),
-                              "--out", str(out)])
-    assert res.exit_code == 2 and "an 8-bit raster is an image, not an elevation model" in res.output, res.output
-    assert len(res.output.strip().splitlines()) == 1 and not out.exists()
-
-
-def test_unknown_acceptance_level_is_refused(scene):
-    res = runner.invoke(app, ["localize", str(scene.query), "--map", str(scene.map), "--dtm", str(scene.dtm),
-                              "--accept", "loose"])
-    assert res.exit_code == 2 and "--accept 'loose': choose one of strict, default, permissive" in res.output
-
-
-def test_a_refused_pose_keeps_its_candidate_and_reason(scene, monkeypatch):
-    cal = {"features": list(FEATURES), "model": {"coef": [0.0] * len(FEATURES), "intercept": 0.0},  # confidence 0.5 for all
-           "levels": {"strict": {"*": 0.9}, "default": {"*": 0.4}, "permissive": {"*": 0.1}}}
-    monkeypatch.setattr("mbl.acceptance.calibration", lambda *a: cal)
-    ok = localize(scene.query, scene.map, dtm=scene.dtm, matcher="sift")
-    strict = localize(scene.query, scene.map, dtm=scene.dtm, matcher="sift", config=LocalizeConfig(accept="strict"))
-    assert ok["status"] == "ok" and ok["evidence"]["confidence"] == 0.5
-    assert strict["status"] == "failed" and strict["reason"].startswith("low confidence 0.50 < 0.90 (strict)")
-    assert np.allclose(strict["candidate_center_world"], ok["center_world"]) and "center_world" not in strict
-
-
-def test_a_broken_camera_json_is_one_line(tmp_path):
-    from mbl.localize.inputs import load_camera
-
-    (tmp_path / "cam.json").write_text("{not json")
-    with pytest.raises(UserError, match=r"cam.json: not valid JSON .*; pass a camera JSON"):
-        load_camera(tmp_path / "cam.json", None)
-    with pytest.raises(UserError, match="nope.json: no such file"):
-        load_camera(tmp_path / "nope.json", None)
 
 
 # ------------------------------------------------------------------------------- --config (issue 15)

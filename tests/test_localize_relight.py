@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 import pytest
 import rasterio
-from test_localize import render_query, rotation_error_deg
+from synthetic_query import render_query, rotation_error_deg
 from typer.testing import CliRunner
 
 from martian_cli.fileio import write_json
