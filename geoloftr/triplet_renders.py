@@ -13,9 +13,8 @@ import numpy as np
 from martian_cli.errors import UserError
 from martian_cli.fileio import read_json
 from martian_cli.frames import Grid, PinholeCamera
-from martian_cli.geotiff import read_dtype, read_geotiff, read_grid
+from martian_cli.geotiff import covering_window, read_dtype, read_geotiff, read_grid
 from martian_cli.layout import MAPS, QUERIES, map_files, query_files
-from martian_cli.relight_files import _covering_window
 from martian_cli.site import resample_to
 
 from .preprocess import declared_bits
@@ -51,7 +50,7 @@ def map_depth(m: MapRender, window) -> np.ndarray:
     if m.elevation_path is None:
         return read_geotiff(m.depth_path, window).data
     wgrid = m.grid.window(*window)
-    cover = _covering_window(read_grid(m.elevation_path), wgrid.bounds)
+    cover = covering_window(read_grid(m.elevation_path), wgrid.bounds)
     return m.z_top - resample_to(read_geotiff(m.elevation_path, cover, elevation=True), wgrid)
 
 

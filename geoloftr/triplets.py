@@ -36,10 +36,9 @@ from rich.console import Console
 
 from martian_cli.errors import UserError
 from martian_cli.fileio import Manifest, atomic_path, parse_shard, read_json
-from martian_cli.geotiff import read_dtm_grid
+from martian_cli.geotiff import read_dtm_cover
 from martian_cli.progress import progress_bar
 from martian_cli.relight_config import RelightConfig
-from martian_cli.relight_files import _covering_window
 
 from .triplet_geometry import parse_sun_offsets, sun_offset
 from .triplet_renders import MapRender, scan_renders
@@ -185,9 +184,7 @@ def make_triplets(renders: str | Path | list, out: str | Path, *, size: tuple[in
 
 def _check_dtm(path: Path, m: MapRender) -> Path:
     """An elevation GeoTIFF in map m's CRS that covers it, or a one-line UserError."""
-    grid = read_dtm_grid(path, m.grid)
-    if _covering_window(grid, m.grid.bounds) is None:
-        raise UserError(f"--dtm {path} does not cover map {m.name}; give an elevation of the whole map area")
+    read_dtm_cover(path, m.grid, what=f"map {m.name}")
     return path
 
 

@@ -241,6 +241,34 @@ def read_dtm_grid(path: str | os.PathLike, map_grid: Grid, option: str = "--dtm"
     return grid
 
 
+def covering_window(grid: Grid, bounds) -> tuple[int, int, int, int] | None:
+    """The pixel window (col0, row0, w, h) of a raster on `grid` whose centres cover `bounds` (xmin, ymin,
+    xmax, ymax) for bilinear sampling, or None when the raster does not reach that far."""
+    xmin, ymin, xmax, ymax = bounds
+    c0, r0 = grid.world_to_pixel(xmin, ymax)
+    c1, r1 = grid.world_to_pixel(xmax, ymin)
+    tol = 0.5 + 1e-6  # a map edge half a DTM post outside the outer centres still samples (edge replication)
+    if c0 < -tol or r0 < -tol or c1 > grid.width - 1 + tol or r1 > grid.height - 1 + tol:
+        return None
+    a, b = max(0, math.floor(c0) - 1), max(0, math.floor(r0) - 1)
+    c, d = min(grid.width, math.ceil(c1) + 2), min(grid.height, math.ceil(r1) + 2)
+    return a, b, c - a, d - b
+
+
+def read_dtm_cover(path: str | os.PathLike, map_grid: Grid, option: str = "--dtm",
+                   what: str = "the map") -> tuple[Grid, tuple[int, int, int, int]]:
+    """`read_dtm_grid`, and the DTM window covering the whole map; a DTM short of the map is refused
+    with both extents named."""
+    grid = read_dtm_grid(path, map_grid, option)
+    window = covering_window(grid, map_grid.bounds)
+    if window is None:
+        xmin, ymin, xmax, ymax = map_grid.bounds
+        dx0, dy0, dx1, dy1 = grid.bounds
+        raise UserError(f"{option} {path} (x {dx0:.1f}..{dx1:.1f}, y {dy0:.1f}..{dy1:.1f} m) does not cover {what} "
+                        f"(x {xmin:.1f}..{xmax:.1f}, y {ymin:.1f}..{ymax:.1f} m); give a DTM of the whole map area")
+    return grid, window
+
+
 def _read_window(tif, page, c0, r0, w, h) -> np.ndarray:
     if c0 == 0 and r0 == 0 and w == page.imagewidth and h == page.imagelength:
         return page.asarray()

@@ -1,17 +1,16 @@
 """Relighting on files (`mars-mbl relight`): a map GeoTIFF relit with a DTM GeoTIFF (same CRS, covering
 it) to a sun given or computed by Mars24, the map's sun given or read from its metadata, both results
-written as GeoTIFFs; and the DTM window that covers a map."""
+written as GeoTIFFs."""
 
 from __future__ import annotations
 
-import math
 import os
 import time
 from pathlib import Path
 
 from .errors import UserError
 from .fileio import check_outputs, check_writable
-from .geotiff import read_dtm_grid, read_geotiff, read_grid, write_geotiff
+from .geotiff import read_dtm_cover, read_geotiff, read_grid, write_geotiff
 from .map_sun import required_map_sun
 from .relight import relight
 from .relight_config import RelightConfig
@@ -44,13 +43,7 @@ def relight_geotiff(map_path: str | os.PathLike, dtm_path: str | os.PathLike, ou
     check_writable(out_path, "--out")
     check_writable(conf_path, "--confidence")
     grid = read_grid(map_path)
-    dtm_grid = read_dtm_grid(dtm_path, grid)
-    window = _covering_window(dtm_grid, grid.bounds)
-    if window is None:
-        xmin, ymin, xmax, ymax = grid.bounds
-        dx0, dy0, dx1, dy1 = dtm_grid.bounds
-        raise UserError(f"{dtm_path} (x {dx0:.1f}..{dx1:.1f}, y {dy0:.1f}..{dy1:.1f} m) does not cover the map "
-                        f"(x {xmin:.1f}..{xmax:.1f}, y {ymin:.1f}..{ymax:.1f} m); give a DTM of the whole map area")
+    _, window = read_dtm_cover(dtm_path, grid)
 
     map_sun = check_sun(required_map_sun(map_path) if map_sun is None else map_sun, "map sun")
     timed = utc is not None or date is not None or lmst is not None
@@ -77,16 +70,3 @@ def relight_geotiff(map_path: str | os.PathLike, dtm_path: str | os.PathLike, ou
             "map_sun": list(map_sun), "target_sun": list(target_sun), "when": when,
             "size_px": [grid.width, grid.height], "res_m": grid.res,
             "confident_fraction": float((conf > 0.5).mean()), "seconds": time.perf_counter() - t0}
-
-
-def _covering_window(dtm_grid, bounds) -> tuple[int, int, int, int] | None:
-    """The DTM pixel window (col0, row0, w, h) whose centres cover `bounds` for bilinear sampling, or None."""
-    xmin, ymin, xmax, ymax = bounds
-    c0, r0 = dtm_grid.world_to_pixel(xmin, ymax)
-    c1, r1 = dtm_grid.world_to_pixel(xmax, ymin)
-    tol = 0.5 + 1e-6  # a map edge half a DTM post outside the outer centres still samples (edge replication)
-    if c0 < -tol or r0 < -tol or c1 > dtm_grid.width - 1 + tol or r1 > dtm_grid.height - 1 + tol:
-        return None
-    a, b = max(0, math.floor(c0) - 1), max(0, math.floor(r0) - 1)
-    c, d = min(dtm_grid.width, math.ceil(c1) + 2), min(dtm_grid.height, math.ceil(r1) + 2)
-    return a, b, c - a, d - b

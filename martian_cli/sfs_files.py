@@ -31,10 +31,9 @@ from .fileio import (
     read_json,
     write_json,
 )
-from .geotiff import read_dtm_grid, read_geotiff, read_grid, write_geotiff
+from .geotiff import covering_window, read_dtm_cover, read_geotiff, read_grid, write_geotiff
 from .layout import sidecar_of
 from .map_sun import required_map_sun
-from .relight_files import _covering_window
 from .sfs import SfsConfig, TileResult, solve_tile
 from .site import resample_to
 from .sun import check_sun
@@ -146,9 +145,7 @@ def _check_inputs(map_paths: list[Path], dtm_path: Path, map_suns):
     suns = []
     for i, p in enumerate(map_paths):
         suns.append(check_sun(map_suns[i] if map_suns else required_map_sun(p), f"the sun of {p}"))
-    dtm_grid = read_dtm_grid(dtm_path, grid)
-    if _covering_window(dtm_grid, grid.bounds) is None:
-        raise UserError(f"{dtm_path} does not cover the map {map_paths[0]}; give a DTM of the whole map area")
+    dtm_grid, _ = read_dtm_cover(dtm_path, grid, what=f"the map {map_paths[0]}")
     return grid, dtm_grid, suns
 
 
@@ -267,7 +264,7 @@ def _solve_file_tile(tile: Tile, map_paths, suns, dtm_path, dtm_grid, grid, conf
     window = (c0, r0, c1 - c0, r1 - r0)
     tgrid = grid.window(*window)
     images = [read_geotiff(p, window).data for p in map_paths]
-    dwin = _covering_window(dtm_grid, tgrid.bounds)
+    dwin = covering_window(dtm_grid, tgrid.bounds)
     dtm = resample_to(read_geotiff(dtm_path, dwin, elevation=True), tgrid)
     if not np.isfinite(dtm).any():  # a tile wholly in a DTM hole: no support, NaN out
         nan = np.full(tgrid.shape, np.nan, np.float32)

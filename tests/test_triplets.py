@@ -498,7 +498,7 @@ def test_reading_a_damaged_part_is_one_line_naming_it(made, tmp_path, how):
 
 def test_dtm_option_gives_the_depth_input(renders, tmp_path):
     """`--dtm` (e.g. a DTM refined by `mars-mbl sfs`) replaces the render's product depth as I_C: given the
-    true surface, depth1 is the truth's normalised depth; a DTM of another CRS is refused."""
+    true surface, depth1 is the truth's normalised depth; a DTM of another CRS, or short of the map, is refused."""
     cols, rows = np.meshgrid(np.arange(MAP_GRID.width), np.arange(MAP_GRID.height))
     gx, gy = MAP_GRID.pixel_to_world(cols, rows)
     write_geotiff(tmp_path / "sharp.tif", height(gx, gy).astype(np.float32), MAP_GRID)
@@ -513,3 +513,7 @@ def test_dtm_option_gives_the_depth_input(renders, tmp_path):
     write_geotiff(tmp_path / "elsewhere.tif", height(gx, gy).astype(np.float32), other)
     res = run_cli("--renders", renders, "--out", tmp_path / "t2", "--dtm", tmp_path / "elsewhere.tif", *BASE)
     assert res.exit_code == 2 and "CRS" in res.output and not (tmp_path / "t2").exists()
+    part = Grid(MAP_GRID.x0, MAP_GRID.y0, MAP_GRID.res, MAP_GRID.width // 2, MAP_GRID.height, MAP_GRID.crs)
+    write_geotiff(tmp_path / "half.tif", height(gx, gy)[:, : MAP_GRID.width // 2].astype(np.float32), part)
+    res = run_cli("--renders", renders, "--out", tmp_path / "t3", "--dtm", tmp_path / "half.tif", *BASE)
+    assert res.exit_code == 2 and "does not cover map" in res.output and not (tmp_path / "t3").exists()
