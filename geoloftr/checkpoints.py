@@ -147,7 +147,11 @@ def read_checkpoint(path: str | os.PathLike) -> dict:
 
 def load_model(path: str | os.PathLike, kind: str | None = None) -> LoFTR:
     """Rebuild the model of our checkpoint, in eval mode; `kind` ('loftr'|'geoloftr') must match if given."""
-    ckpt = read_checkpoint(path)
+    return model_of(read_checkpoint(path), path, kind)
+
+
+def model_of(ckpt: dict, path: str | os.PathLike, kind: str | None = None) -> LoFTR:
+    """`load_model` of a checkpoint already read (`read_checkpoint`; `path` names it in errors)."""
     if kind is not None and ckpt["model"] != kind:
         raise UserError(f"{path} holds a {ckpt['model']} model, not {kind}")
     model = build_model(ckpt["model"], ModelConfig.from_dict(ckpt["config"]), pretrained=False)

@@ -62,10 +62,10 @@ def main() -> None:
         write_json(args.out, {"checkpoint": str(args.checkpoint), "triplets": str(args.triplets),
                               "split": args.split, "pairs": args.max_pairs, "rows": rows, "best_k": best["k"]})
     if args.write:
-        from geoloftr.checkpoints import load_model, read_checkpoint, save_checkpoint
+        from geoloftr.checkpoints import model_of, read_checkpoint, save_checkpoint
 
         ckpt = read_checkpoint(args.checkpoint)
-        model = load_model(args.checkpoint)
+        model = model_of(ckpt, args.checkpoint)
         model.config = dataclasses.replace(model.config, fine_sharpness=best["k"])
         save_checkpoint(args.write, model, ckpt["config_name"], ckpt["extra"])
         print(f"wrote {args.write} with fine_sharpness {best['k']:g}")

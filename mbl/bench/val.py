@@ -22,7 +22,7 @@ def run_val(checkpoints: dict[str, str], triplets: dict[str, str], out: str | os
             val_max: int = 200, batch: int = 4, threads: int | None = None) -> dict:
     """Score each {name: checkpoint} on the validation split of each {name: triplets folder};
     writes OUT/val.json and OUT/val.md, returns the JSON."""
-    from geoloftr.checkpoints import checkpoint_depth_input, load_model, read_checkpoint
+    from geoloftr.checkpoints import checkpoint_depth_input, model_of, read_checkpoint
     from geoloftr.train import evaluate, spread
     from geoloftr.triplet_dataset import TripletDataset
 
@@ -31,9 +31,10 @@ def run_val(checkpoints: dict[str, str], triplets: dict[str, str], out: str | os
     if threads:
         torch.set_num_threads(threads)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    models = {name: load_model(path).to(device) for name, path in checkpoints.items()}  # fail before scoring
+    ckpts = {name: read_checkpoint(path) for name, path in checkpoints.items()}  # fail before scoring
+    models = {name: model_of(ckpts[name], path).to(device) for name, path in checkpoints.items()}
     # each model sees the depth it was trained on (a checkpoint of `train --depth-input truth`: the true surface)
-    depth_of = {name: checkpoint_depth_input(read_checkpoint(path)) for name, path in checkpoints.items()}
+    depth_of = {name: checkpoint_depth_input(ckpt) for name, ckpt in ckpts.items()}
     sets = {}
     for name, folder in triplets.items():
         for depth_input in sorted(set(depth_of.values())):

@@ -57,7 +57,7 @@ def load_matcher_model(kind: str, path: Path):
     the depth input its weights were trained on (`train --depth-input`; public releases: the product's)."""
     import torch
 
-    from geoloftr.checkpoints import FORMAT, checkpoint_depth_input, load_model, load_weights, state_dict_from_file
+    from geoloftr.checkpoints import FORMAT, checkpoint_depth_input, load_weights, model_of, state_dict_from_file
     from geoloftr.config import get_config
     from geoloftr.model import build_model
 
@@ -66,7 +66,7 @@ def load_matcher_model(kind: str, path: Path):
     except Exception:  # not ours: state_dict_from_file below says what is wrong with the file
         ckpt = None
     if isinstance(ckpt, dict) and ckpt.get("format") == FORMAT:
-        return load_model(path, kind), checkpoint_depth_input(ckpt)
+        return model_of(ckpt, path, kind), checkpoint_depth_input(ckpt)
     model = build_model(kind, get_config("full"), pretrained=False)
     load_weights(model, state_dict_from_file(path), allow_loftr_init=False)
     return model.eval(), "product"
