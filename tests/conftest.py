@@ -1,12 +1,15 @@
-"""Shared fixtures: a tiny synthetic site (made once per test session), a query of it, an isolated cache."""
+"""Shared fixtures: a tiny synthetic site (made once per test session), a query of it, an isolated cache,
+`mars-mbl render` in-process and a guard that no render starts."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 from synthetic_query import make_scene
+from typer.testing import CliRunner
 
 from martian_cli.synth import synth_site
+from mbl.cli import app
 
 # Small tensors on 2 cores: one thread avoids oversubscription (5-20x faster when other work runs).
 torch.set_num_threads(1)
@@ -33,3 +36,21 @@ def default_site_env(tmp_path, monkeypatch):
     cache = tmp_path / "mars-mbl-cache"
     monkeypatch.setenv("MARS_MBL_CACHE", str(cache))
     return cache
+
+
+@pytest.fixture
+def render_cli():
+    """`mars-mbl render ARGS...` in-process; returns typer's result."""
+    runner = CliRunner()
+    return lambda *args, **kw: runner.invoke(app, ["render", *map(str, args)], **kw)
+
+
+@pytest.fixture
+def no_blender(monkeypatch):
+    """Rendering must not start: the checks come first."""
+    from martian_cli import render as render_mod
+
+    def started(self):
+        raise AssertionError("the render started before the checks")
+
+    monkeypatch.setattr(render_mod.SiteRenderer, "start", started)

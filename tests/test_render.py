@@ -8,10 +8,8 @@ import math
 import cv2
 import numpy as np
 import pytest
-from typer.testing import CliRunner
 
 from martian_cli.blender import RenderSettings
-from martian_cli.dataset import dataset_config, map_suns
 from martian_cli.errors import UserError
 from martian_cli.frames import MARS_RADIUS_M, Grid, MarsCRS, PinholeCamera
 from martian_cli.geotiff import Raster, read_geotiff
@@ -25,7 +23,6 @@ from martian_cli.render import (
 from martian_cli.render_terrain import coarser_spacing, mesh_spacing, sample_lattice
 from martian_cli.site import sample_bilinear, sample_pixels
 from martian_cli.site_folder import write_site
-from mbl.cli import app
 
 LAT, LON = 18.4, 77.45
 CAM = PinholeCamera.from_lens(96, 72, 32.0, 80.0)  # f = 38.4 px
@@ -82,11 +79,6 @@ def pillar_site(tmp_path_factory):
               "truth_surface": Raster(surface, gt), "truth_albedo": Raster(np.full(gt.shape, 0.25, np.float32), gt)}
     return write_site(tmp_path_factory.mktemp("pillar_site"), "pillar", LAT, LON, layers, {"generator": "test"})
 
-
-@pytest.fixture
-def cli():
-    runner = CliRunner()
-    return lambda *args, **kw: runner.invoke(app, ["render", *map(str, args)], **kw)
 
 
 # ------------------------------------------------------------------------------------- geometry
@@ -244,8 +236,8 @@ def test_sun_from_a_time_uses_mars24_and_the_heliocentric_distance(tiny_site):
 
 # ----------------------------------------------------------------------------------------- CLI
 
-def test_cli_renders_map_and_observation(cli, tiny_site, tmp_path):
-    res = cli("--el", 10, "--az", 180, "--site", tiny_site.folder, "--out", tmp_path, "--res", 2, "--alt", 30,
+def test_cli_renders_map_and_observation(render_cli, tiny_site, tmp_path):
+    res = render_cli("--el", 10, "--az", 180, "--site", tiny_site.folder, "--out", tmp_path, "--res", 2, "--alt", 30,
               "--size", "96x72", "--samples", 2, "--bits", 16)
     assert res.exit_code == 0, res.output
     names = {"maps/map.tif", "maps/map_depth.tif", "maps/map_truth_depth.tif", "maps/map.json",
@@ -275,90 +267,18 @@ def test_cli_renders_map_and_observation(cli, tiny_site, tmp_path):
     (["--el", 10], "--el and --az"),
     (["--el", 10, "--az", 0, "--region", "0,0,1,1"], "leaves the site"),
 ])
-def test_bad_input_is_one_line_exit_2_and_writes_nothing(cli, tiny_site, tmp_path, args, message):
-    res = cli(*args, "--site", tiny_site.folder, "--out", tmp_path / "out")
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(render_cli, tiny_site, tmp_path, args, message):
+    res = render_cli(*args, "--site", tiny_site.folder, "--out", tmp_path / "out")
     assert res.exit_code == 2
     assert message in res.output and len(res.output.strip().splitlines()) == 1, res.output
     assert not (tmp_path / "out").exists()
 
 
-def test_missing_site_is_one_line(cli, tmp_path):
-    res = cli("--el", 10, "--az", 0, "--site", tmp_path / "nowhere", "--out", tmp_path / "out")
+def test_missing_site_is_one_line(render_cli, tmp_path):
+    res = render_cli("--el", 10, "--az", 0, "--site", tmp_path / "nowhere", "--out", tmp_path / "out")
     assert res.exit_code == 2 and "not a site folder" in res.output
     assert not (tmp_path / "out").exists()
 
-
-# ------------------------------------------------------------------------------------- datasets
-
-DATASET_TOML = """
-seed = 3
-[observations]
-count = 3
-altitude_m = [15, 30]
-pitch_deg = [0, 8]
-sun_el_deg = [20, 60]
-sun_az_deg = [0, 360]
-camera = {width = 64, height = 48, focal_mm = 32, sensor_mm = 80}
-[maps]
-sun_el_deg = [30, 90]
-sun_az_deg = [0, 180]
-res_m = 4.0
-[render]
-samples = 2
-"""
-
-
-@pytest.fixture
-def dataset_cfg(tmp_path, tiny_site):
-    p = tmp_path / "dataset.toml"
-    p.write_text(f'site = "{tiny_site.folder}"\n' + DATASET_TOML)
-    return p
-
-
-def test_dataset_shards_are_disjoint_deterministic_and_resumable(cli, dataset_cfg, tmp_path):
-    shared = tmp_path / "shared"
-    for k in (0, 1):
-        res = cli("dataset", "--config", dataset_cfg, "--out", shared, "--shard", f"{k}/2")
-        assert res.exit_code == 0, res.output
-    manifest = json.loads((shared / "manifest.json").read_text())
-    assert manifest["count"] == 6  # 3 maps (30/0, 30/180, 90) + 3 observations
-    shard_items = [set(json.loads(p.read_text())["items"]) for p in sorted((shared / "manifest.d").glob("*.json"))]
-    assert len(shard_items) == 2 and not shard_items[0] & shard_items[1]
-    for entry in manifest["items"].values():
-        assert all((shared / f).is_file() for f in entry["files"])
-    again = cli("dataset", "--config", dataset_cfg, "--out", shared, "--shard", "0/2")
-    assert "rendered 0" in again.output
-    # one process, same seed: the same poses, suns and pixels as the two shards together
-    single = tmp_path / "single"
-    assert cli("dataset", "--config", dataset_cfg, "--out", single).exit_code == 0
-    for i in range(3):
-        a, b = (json.loads((d / "queries" / f"obs_{i:06d}.json").read_text()) for d in (shared, single))
-        assert a["center_world"] == b["center_world"] and a["sun"] == b["sun"]
-        assert 15.0 <= a["altitude_agl"] <= 30.0 and 0.0 <= a["pitch_deg"] <= 8.0
-        assert (shared / "queries" / f"obs_{i:06d}.png").read_bytes() == (single / "queries" / f"obs_{i:06d}.png").read_bytes()
-    assert {p.name for p in (single / "maps").glob("*.json")} == {"map_el30_az0.json", "map_el30_az180.json", "map_el90_az0.json"}
-
-
-def test_dataset_shard_auto_reads_the_slurm_array(cli, dataset_cfg, tmp_path):
-    res = cli("dataset", "--config", dataset_cfg, "--out", tmp_path / "d", "--shard", "auto", "--n-obs", 1,
-              "--map-el", "90", env={"SLURM_ARRAY_TASK_ID": "1", "SLURM_ARRAY_TASK_COUNT": "2"})
-    assert res.exit_code == 0, res.output
-    assert "shard 1/2" in res.output
-    assert list(json.loads((tmp_path / "d" / "manifest.json").read_text())["items"]) == ["queries/obs_000000"]
-
-
-def test_dataset_config_checks(tmp_path):
-    bad = tmp_path / "bad.toml"
-    bad.write_text("[observations]\ncounts = 3\n")
-    with pytest.raises(UserError, match="unknown key 'counts'"):
-        dataset_config(bad)
-    with pytest.raises(UserError, match="lo <= hi"):
-        dataset_config(altitude_m=(100.0, 50.0))
-    with pytest.raises(UserError, match="outside 0..90"):
-        dataset_config(map_sun_el_deg=(30.0, 95.0))
-    cfg = dataset_config(map_sun_el_deg=(30.0, 90.0), map_sun_az_deg=(0.0, 22.5, 45.0), az_convention="martian")
-    names = [n for n, _ in map_suns(cfg)]
-    assert names == ["map_el30_az90", "map_el30_az67.5", "map_el30_az45", "map_el90_az90"]
 
 
 def test_default_site_pose_is_nadir_at_100m_over_the_centre(tiny_site):
@@ -381,17 +301,6 @@ def test_vertex_budget_coarsens_the_mesh(tiny_site):
 
 # ------------------------------------------------------------------- bad input found by probing (issue 14)
 
-@pytest.fixture
-def no_blender(monkeypatch):
-    """Rendering must not start: the checks come first."""
-    from martian_cli import render as render_mod
-
-    def started(self):
-        raise AssertionError("the render started before the checks")
-
-    monkeypatch.setattr(render_mod.SiteRenderer, "start", started)
-
-
 @pytest.mark.parametrize("args, message", [
     (["--tile", -5], "--tile -5: map tiles must be 64..8192 px"),
     (["--tile", 0], "--tile 0: map tiles must be 64..8192 px"),
@@ -401,23 +310,19 @@ def no_blender(monkeypatch):
     (["--el", "nan"], "elevation must be > 0"),
     (["--az", "inf"], "finite"),
 ])
-def test_tile_and_sun_are_range_checked(cli, tiny_site, tmp_path, no_blender, args, message):
+def test_tile_and_sun_are_range_checked(render_cli, tiny_site, tmp_path, no_blender, args, message):
     base = {"--el": 10, "--az": 0}
     for k, v in zip(args[::2], args[1::2], strict=True):
         base[k] = v
-    res = cli(*[x for kv in base.items() for x in kv], "--site", tiny_site.folder, "--out", tmp_path / "out")
+    res = render_cli(*[x for kv in base.items() for x in kv], "--site", tiny_site.folder, "--out", tmp_path / "out")
     assert res.exit_code == 2, res.output
     assert message in res.output and len(res.output.strip().splitlines()) == 1, res.output
     assert not (tmp_path / "out").exists()
 
 
-def test_a_sun_on_the_horizon_is_refused_for_dataset_maps_too():
-    with pytest.raises(UserError, match="elevation must be > 0"):
-        dataset_config(map_sun_el_deg=(0.0, 30.0))
-
 
 @pytest.mark.parametrize("case", ["out is a file", "out under a file", "read-only"])
-def test_unwritable_out_fails_before_the_render(cli, tiny_site, tmp_path, no_blender, monkeypatch, case):
+def test_unwritable_out_fails_before_the_render(render_cli, tiny_site, tmp_path, no_blender, monkeypatch, case):
     import os
 
     (tmp_path / "afile").write_text("x")
@@ -428,106 +333,19 @@ def test_unwritable_out_fails_before_the_render(cli, tiny_site, tmp_path, no_ble
         real = os.access
         monkeypatch.setattr(os, "access", lambda p, mode, **k: str(p) != str(tmp_path / "ro") and real(p, mode, **k))
     for args in (["--el", 10, "--az", 0, "--site", tiny_site.folder], ["dataset", "--site", tiny_site.folder]):
-        res = cli(*args, "--out", out)
+        res = render_cli(*args, "--out", out)
         assert res.exit_code == 2, res.output
         assert "--out" in res.output and len(res.output.strip().splitlines()) == 1, res.output
     assert (tmp_path / "afile").read_text() == "x" and list((tmp_path / "ro").iterdir()) == []
 
 
-def test_an_interrupted_single_render_does_not_promise_a_resume(cli, tiny_site, tmp_path, monkeypatch):
+def test_an_interrupted_single_render_does_not_promise_a_resume(render_cli, tiny_site, tmp_path, monkeypatch):
     import mbl.commands.render as cmd
 
     def interrupted(*a, **k):
         raise KeyboardInterrupt
 
     monkeypatch.setattr(cmd, "render", interrupted)
-    res = cli("--el", 10, "--az", 0, "--site", tiny_site.folder, "--out", tmp_path / "out")
+    res = render_cli("--el", 10, "--az", 0, "--site", tiny_site.folder, "--out", tmp_path / "out")
     assert res.exit_code == 130
     assert "resume" not in res.output.replace("`render dataset` resumes", "") and "starts over" in res.output
-
-
-SHARD_ENVS = ("SLURM_ARRAY_TASK_ID", "SLURM_ARRAY_TASK_MIN", "SLURM_ARRAY_TASK_COUNT", "JOB_COMPLETION_INDEX",
-              "JOB_COMPLETIONS", "MARS_MBL_SHARDS")
-
-
-@pytest.mark.parametrize("env, expected", [
-    ({"SLURM_ARRAY_TASK_ID": "3", "SLURM_ARRAY_TASK_COUNT": "4"}, (3, 4)),
-    ({"SLURM_ARRAY_TASK_ID": "12", "SLURM_ARRAY_TASK_MIN": "10", "SLURM_ARRAY_TASK_COUNT": "4"}, (2, 4)),
-    ({"JOB_COMPLETION_INDEX": "2", "JOB_COMPLETIONS": "5"}, (2, 5)),
-    ({"JOB_COMPLETION_INDEX": "2", "MARS_MBL_SHARDS": "3", "JOB_COMPLETIONS": "9"}, (2, 3)),
-    ({"JOB_COMPLETION_INDEX": "0"}, (0, 1)),
-    ({"JOB_COMPLETION_INDEX": "7"}, "MARS_MBL_SHARDS (the number of shards) is not set"),
-    ({"SLURM_ARRAY_TASK_ID": "5", "SLURM_ARRAY_TASK_COUNT": "2"}, "is 5 and SLURM_ARRAY_TASK_COUNT is 2"),
-    ({"SLURM_ARRAY_TASK_ID": "x"}, "SLURM_ARRAY_TASK_ID='x' is not an integer"),
-    ({"JOB_COMPLETION_INDEX": "1", "JOB_COMPLETIONS": "two"}, "JOB_COMPLETIONS='two' is not an integer"),
-    ({"JOB_COMPLETION_INDEX": "-1", "JOB_COMPLETIONS": "2"}, "need 0 <= index < count"),
-])
-def test_shard_auto_is_range_checked(monkeypatch, env, expected):
-    from martian_cli.fileio import parse_shard
-
-    for name in SHARD_ENVS:
-        monkeypatch.delenv(name, raising=False)
-    for name, value in env.items():
-        monkeypatch.setenv(name, value)
-    if isinstance(expected, tuple):
-        assert parse_shard("auto") == expected
-    else:
-        with pytest.raises(UserError, match=expected.replace("(", r"\(").replace(")", r"\)")):
-            parse_shard("auto")
-
-
-def test_render_dataset_refuses_an_out_of_range_auto_shard(cli, dataset_cfg, tmp_path, monkeypatch, no_blender):
-    for name in SHARD_ENVS:
-        monkeypatch.delenv(name, raising=False)
-    monkeypatch.setenv("JOB_COMPLETION_INDEX", "7")
-    res = cli("dataset", "--config", dataset_cfg, "--out", tmp_path / "ds", "--shard", "auto")
-    assert res.exit_code == 2 and "--shard auto" in res.output, res.output
-    assert len(res.output.strip().splitlines()) == 1 and not (tmp_path / "ds").exists()
-
-
-def test_resume_checks_the_files_of_each_manifest_entry(tmp_path):
-    from martian_cli.fileio import Manifest, file_is_whole
-    from martian_cli.geotiff import write_geotiff
-
-    q = tmp_path / "queries"
-    q.mkdir()
-    ok, buf = cv2.imencode(".png", np.full((40, 60), 90, np.uint8))
-    for i in range(4):
-        (q / f"obs_{i}.png").write_bytes(buf.tobytes())
-        np.savez_compressed(q / f"obs_{i}_depth.npz", depth=np.random.default_rng(i).random((40, 60)))
-        (q / f"obs_{i}.json").write_text("{}")
-    write_geotiff(tmp_path / "m.tif", np.random.default_rng(0).random((1100, 1100)).astype(np.float32),
-                  Grid(0.0, 0.0, 1.0, 1100, 1100, MarsCRS()))
-    m = Manifest(tmp_path, "0/1")
-    for i in range(4):
-        m.add(f"queries/obs_{i}", {"files": [f"queries/obs_{i}.png", f"queries/obs_{i}_depth.npz",
-                                             f"queries/obs_{i}.json"]})
-    m.add("maps/m", {"files": ["m.tif"]})
-    assert all(file_is_whole(p) for p in (*q.iterdir(), tmp_path / "m.tif"))
-    png = (q / "obs_0.png").read_bytes()
-    (q / "obs_0.png").write_bytes(png[:len(png) // 2])  # truncated image
-    (q / "obs_1_depth.npz").unlink()  # deleted depth
-    npz = (q / "obs_2_depth.npz").read_bytes()
-    (q / "obs_2_depth.npz").write_bytes(npz[:len(npz) - 30])  # truncated depth
-    tif = (tmp_path / "m.tif").read_bytes()
-    (tmp_path / "m.tif").write_bytes(tif[:len(tif) // 2])
-    again = Manifest(tmp_path, "0/1")  # the rerun
-    assert set(again.merge()["items"]) == {"queries/obs_3"}
-    assert not again.done("queries/obs_0") and again.done("queries/obs_3")
-    assert set(json.loads((tmp_path / "manifest.json").read_text())["items"]) == {"queries/obs_3"}
-
-
-def test_dataset_resume_redoes_a_truncated_png_and_a_deleted_depth(cli, dataset_cfg, tmp_path):
-    out = tmp_path / "d"
-    args = ("dataset", "--config", dataset_cfg, "--out", out, "--n-obs", 1, "--map-el", "90")
-    assert cli(*args).exit_code == 0
-    png = out / "queries" / "obs_000000.png"
-    whole = png.read_bytes()
-    png.write_bytes(whole[:len(whole) // 2])
-    res = cli(*args)
-    assert res.exit_code == 0 and "rendered 1," in res.output, res.output
-    assert png.read_bytes() == whole
-    (out / "queries" / "obs_000000_depth.npz").unlink()
-    res = cli(*args)
-    assert "rendered 1," in res.output and (out / "queries" / "obs_000000_depth.npz").is_file(), res.output
-    assert "rendered 0," in cli(*args).output
