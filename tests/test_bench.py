@@ -402,3 +402,28 @@ def test_threads_below_one_is_refused_before_any_work(monkeypatch, tmp_path, com
     res = runner.invoke(app, ["bench", *command, "--threads", threads, "--out", str(tmp_path / "o")])
     assert res.exit_code == 2, res.output
     assert f"--threads {threads}: need at least 1" in res.output and len(res.output.strip().splitlines()) == 1
+
+
+def test_depth_use_measures_what_the_mergers_take_from_the_depth(tmp_path):
+    """`mbl.bench.depth_use`: a closed gate adds nothing and no depth gets through; an open one does; a
+    LoFTR checkpoint (no depth input) is refused before any triplet is read."""
+    import torch
+
+    from geoloftr.checkpoints import save_checkpoint
+    from geoloftr.config import get_config
+    from geoloftr.model import build_model
+    from mbl.bench.depth_use import depth_use, merger_shares
+
+    torch.manual_seed(0)
+    model = build_model("geoloftr", get_config("tiny", merger_residual=True)).eval()
+    samples = [{"image1": torch.rand(1, 64, 64), "depth1": torch.rand(1, 64, 64)} for _ in range(3)]
+    closed = merger_shares(model, samples)
+    assert all(v["merger_share"] == 0 and v["other_depth_change"] == 0 for v in closed.values())
+    with torch.no_grad():
+        model.geo_merger_coarse.gate.fill_(1.0)
+        model.geo_merger_fine.gate.fill_(1.0)
+    opened = merger_shares(model, samples)
+    assert all(v["merger_share"] > 0.01 and v["other_depth_change"] > 1e-3 for v in opened.values())
+    save_checkpoint(tmp_path / "loftr.pt", build_model("loftr", get_config("tiny")), "tiny")
+    with pytest.raises(UserError, match="no depth input"):
+        depth_use(tmp_path / "loftr.pt", tmp_path / "no-triplets")

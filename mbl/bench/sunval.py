@@ -54,15 +54,17 @@ def _same_triplets(plain, relit, folder) -> None:
         raise UserError(f"{folder}: was not made with `make-triplets --relight`")
 
 
-def score_pair(matcher, arrays: dict) -> dict:
-    """Match one stored triplet (Geo-LoFTR given the depth its weights were trained on); counts of matches,
-    matches with a true warp, right at 1 and 3 px."""
+def score_pair(matcher, arrays: dict, depth: np.ndarray | None = None) -> dict:
+    """Match one stored triplet (Geo-LoFTR given the depth its weights were trained on, or `depth`: an I_C
+    of the same size for the model only, the truth still judging); counts of matches, matches with a true
+    warp, right at 1 and 3 px."""
     import torch
 
     from geoloftr.triplet_dataset import depth_input_of
     from geoloftr.warp import GEOMETRY_KEYS, warp_query_to_window
 
-    depth = depth_input_of(arrays, matcher.depth_input) if matcher.uses_depth else None
+    if matcher.uses_depth and depth is None:
+        depth = depth_input_of(arrays, matcher.depth_input)
     t = time.perf_counter()
     m = matcher.match(arrays["image0"], arrays["image1"], depth)
     seconds = time.perf_counter() - t

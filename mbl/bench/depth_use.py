@@ -1,0 +1,95 @@
+"""Does a Geo-LoFTR checkpoint use its depth input? Held-out triplets matched three ways.
+
+Each pair is matched with its own map depth, with the depth of another window of the split (same size,
+other terrain) and with a flat DTM's (normalised depth 1 everywhere); the renderer's geometry judges the
+matches, as `bench sun-val` does. A model that takes its geometry from the depth loses precision when
+the depth lies; one whose mergers learned to ignore it does not. Beside it, per merger: the share of the
+map features the merger adds (|merged - image features| / |image features|) and how much another
+window's depth changes the merged features (relative), on the same windows.
+
+    .venv/bin/python -m mbl.bench.depth_use CKPT --triplets FOLDER [--split val] [--max-pairs 48] [--out F.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from martian_cli.errors import UserError
+from martian_cli.fileio import write_json
+
+
+def merger_shares(model, samples: list[dict]) -> dict:
+    """Per merger (coarse, fine): the share of the map features it adds, and the relative change of the
+    merged features when each window gets the next window's depth (`samples`: TripletDataset items)."""
+    import torch
+
+    img = torch.stack([x["image1"] for x in samples])
+    dep = torch.stack([x["depth1"] for x in samples])
+    with torch.no_grad():
+        feat_c, feat_f = model.backbone(img)
+        own, other = model.encode_map(img, dep), model.encode_map(img, dep.roll(1, 0))
+        raw = {"coarse": model.pos_encoding(feat_c), "fine": feat_f}
+    return {k: {"merger_share": float((own[k] - raw[k]).norm() / raw[k].norm()),
+                "other_depth_change": float((other[k] - own[k]).norm() / own[k].norm())} for k in raw}
+
+
+def depth_use(checkpoint: Path, triplets: Path, split: str = "val", max_pairs: int = 48) -> dict:
+    """P@1/P@3 px and matches per pair with the own, another window's and a flat depth; merger shares."""
+    from geoloftr.checkpoints import read_checkpoint
+    from geoloftr.train import spread
+    from geoloftr.triplet_dataset import TripletDataset, depth_input_of
+    from mbl.matchers import make_matcher
+
+    from .sunval import score_pair
+
+    if read_checkpoint(checkpoint)["model"] != "geoloftr":
+        raise UserError(f"{checkpoint} holds a LoFTR, which has no depth input; give a Geo-LoFTR checkpoint")
+    m = make_matcher("geoloftr", str(checkpoint))
+    ds = TripletDataset(triplets, split=split, depth_input=m.depth_input)
+    idx = spread(list(range(len(ds))), max_pairs)
+    if len(idx) < 2:
+        raise UserError(f"{triplets}: the {split} split has {len(idx)} triplets; need at least 2 to swap depths")
+    arrays = [ds.arrays(i) for i in idx]
+    own = [depth_input_of(a, m.depth_input) for a in arrays]
+    n = len(arrays)
+    # the model's input only: the judge keeps each triplet's true geometry
+    variants = {"own depth": own, "another window's depth": [own[(j + 1) % n] for j in range(n)],
+                "flat DTM": [np.ones_like(d) for d in own]}
+    rows = {}
+    for name, depths in variants.items():
+        s = [score_pair(m, a, d) for a, d in zip(arrays, depths, strict=True)]
+        with_gt = max(sum(x["with_gt"] for x in s), 1)
+        rows[name] = {"p1": sum(x["ok1"] for x in s) / with_gt, "p3": sum(x["ok3"] for x in s) / with_gt,
+                      "matches_per_pair": sum(x["matches"] for x in s) / n}
+        print(name, rows[name], flush=True)
+    shares = merger_shares(m.model, [ds[i] for i in idx[:16]])
+    gates = {k: float(getattr(m.model, f"geo_merger_{k}").gate.item())
+             if getattr(m.model, f"geo_merger_{k}").gate is not None else None for k in ("coarse", "fine")}
+    return {"checkpoint": str(checkpoint), "triplets": str(triplets), "split": split, "pairs": len(idx),
+            "depth_input": m.depth_input, "precision": rows, "mergers": shares, "gates": gates}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("checkpoint", type=Path, help="our geoloftr checkpoint")
+    ap.add_argument("--triplets", type=Path, required=True, help="a triplets folder (relit for a relit model)")
+    ap.add_argument("--split", default="val", help="val (held out by query), train or all")
+    ap.add_argument("--max-pairs", type=int, default=48, help="score at most this many triplets, spread over the split")
+    ap.add_argument("--out", type=Path, help="write the result as JSON here")
+    args = ap.parse_args()
+    try:
+        result = depth_use(args.checkpoint, args.triplets, args.split, args.max_pairs)
+    except UserError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+    print(result["mergers"], result["gates"])
+    if args.out:
+        write_json(args.out, result)
+
+
+if __name__ == "__main__":
+    main()
