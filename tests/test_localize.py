@@ -132,7 +132,7 @@ def test_no_match_survives_from_the_black_corners_of_a_turned_query(scene, monke
         raise RuntimeError("captured")
 
     monkeypatch.setattr(sys.modules["mbl.localize.pose"], "solve_pnp", capture)  # the stage, not mbl.localize()
-    cfg = LocalizeConfig(search_size_m=40.0, window_width_px=256, top_k_per_window=10**6, min_matches=1)
+    cfg = LocalizeConfig(search_size_m=40.0, window_width_m=64.0, top_k_per_window=10**6, min_matches=1)
     with pytest.raises(RuntimeError, match="captured"):
         localize(scene.query, scene.map, dtm=scene.dtm, matcher=_EveryPixelMatcher(), config=cfg,
                  prior=tuple(float(v) for v in scene.prior.split(",")), yaw_prior_deg=45.0)
@@ -307,11 +307,33 @@ def test_feature_cache_memory_is_bounded():
     assert cache.get("ns", Window(0, 0, 8, 8)) is None and cache.get("ns", Window(4, 0, 8, 8)) is not None
 
 
+def test_windows_have_one_ground_size_at_any_map_resolution(scene, tmp_path, monkeypatch):
+    """A map at twice the pixel size gets windows of half the pixels: the same ground, so the matchers see
+    the scale they were trained at (1024 px windows on a 0.5 m/px map left Geo-LoFTR without an inlier)."""
+    from martian_cli.geotiff import read_geotiff
+
+    loc = sys.modules["mbl.localize"]  # the package (`mbl.localize` the attribute is the function)
+    ortho = read_geotiff(scene.map)
+    g = ortho.grid
+    coarse = Grid(g.x0, g.y0, 2 * g.res, g.width // 2, g.height // 2, g.crs)
+    write_geotiff(tmp_path / "coarse.tif", cv2.resize(ortho.data, (coarse.width, coarse.height),
+                                                      interpolation=cv2.INTER_AREA), coarse)
+    shapes, layout = [], loc.layout_windows
+    monkeypatch.setattr(loc, "layout_windows", lambda grid, area, shape, overlap: shapes.append(
+        shape[0] * grid.res) or layout(grid, area, shape, overlap))
+    cfg = LocalizeConfig(window_width_m=48.0, search_size_m=40.0)
+    prior = tuple(float(v) for v in scene.prior.split(","))
+    for m in (scene.map, tmp_path / "coarse.tif"):
+        res = localize(scene.query, m, dtm=scene.dtm, matcher="sift", config=cfg, prior=prior)
+        assert res["status"] == "ok", res
+    assert shapes == [48.0, 48.0]
+
+
 def test_python_api_is_exported():
     import mbl
 
     assert callable(mbl.localize) and Path(mbl.__file__).parent.name == "mbl"
-    assert LocalizeConfig().window_width_px == 1024 and LocalizeConfig().search_size_m == 1000.0
+    assert LocalizeConfig().window_px(0.25) == 1024 and LocalizeConfig().search_size_m == 1000.0  # the paper's
 
 
 # ------------------------------------------------------------------------------- --config (issue 15)
@@ -330,7 +352,7 @@ def test_config_file_sets_the_pipeline_and_flags_override_it(scene, tmp_path):
     cfg = pose["config"]  # the pose records what it was made with
     assert cfg["search_size_m"] == 80.0 and cfg["resize_long_side"] == 480 and cfg["accept"] == "permissive"
     assert cfg["plausibility"]["altitude_m"] == [5.0, 400.0] and cfg["relight_config"]["sky"] == 0.1
-    assert cfg["window_width_px"] == LocalizeConfig().window_width_px  # keys left out keep the defaults
+    assert cfg["window_width_m"] == LocalizeConfig().window_width_m  # keys left out keep the defaults
     assert cfg["min_matches"] == 100 and cfg["top_k_per_window"] == 500  # SIFT's own, the paper's
     c0, r0, c1, r1 = pose["search_area_px"]
     assert c1 - c0 == 320  # --search-size 80 m at 0.25 m/px, not the file's 60 m
@@ -375,7 +397,8 @@ def test_match_selection_is_the_matchers_unless_the_config_sets_it():
     ("broken.toml", "search_size_m = = 3", "not valid TOML"),
     ("unknown key.toml", "search_radius_m = 3.0", "unknown key 'search_radius_m'"),
     ("unknown nested key.toml", "[relight_config]\nskies = 0.1", "unknown key 'relight_config.skies'"),
-    ("wrong type.toml", 'window_width_px = "wide"', "window_width_px = 'wide': expected a whole number"),
+    ("wrong type.toml", 'window_width_m = "wide"', "window_width_m = 'wide': expected a number"),
+    ("no window.toml", "window_width_m = 0.0", "window_width_m = 0.0: must be a finite number of metres > 0"),
     ("table as value.toml", "plausibility = 3", "plausibility is a table"),
     ("no matches.toml", "min_matches = 0", "min_matches = 0: expected a whole number >= 1"),
     ("bad level.toml", 'accept = "loose"', "accept = 'loose': choose one of"),

@@ -258,12 +258,12 @@ def _render_map(renderer: SiteRenderer, grid: Grid, sun: Sun, folder: Path, prog
 # ------------------------------------------------------------------------------------------ flight
 
 
-def _localize_config(cfg: FlyConfig, grid: Grid, altitude_m: float) -> LocalizeConfig:
-    """Map windows as wide as the query's ground footprint (at 100 m over a 0.25 m map: 1000 px, about
-    localize's default 1024): a search box smaller than a window gets one window, centred on it."""
+def _localize_config(cfg: FlyConfig, altitude_m: float) -> LocalizeConfig:
+    """Map windows as wide as the query's ground footprint (at 100 m: 250 m, about localize's default
+    256 m): a search box smaller than a window gets one window, centred on it."""
     width_m = altitude_m * cfg.camera.width / cfg.camera.fx
     tilt = {} if cfg.imu_tilt_sigma_deg is None else {"tilt_prior_sigma_deg": cfg.imu_tilt_sigma_deg}
-    return LocalizeConfig(window_width_px=max(64, int(round(width_m / grid.res))), **tilt)
+    return LocalizeConfig(window_width_m=width_m, **tilt)
 
 
 def _fly_loop(out: Path, renderer: SiteRenderer, map_path: Path, grid: Grid, traj: Trajectory, vio, fix_idx,
@@ -346,7 +346,7 @@ def _localize_cached(path: Path, query: Path, map_path: Path, grid: Grid, cfg: F
             return r
     depth = MapFiles(map_path).depth
     return localize(query, map_path, dtm=None if depth.exists() else s.path("dtm"), matcher=cfg.matcher,
-                    config=_localize_config(cfg, grid, altitude_m), out=path, relight=cfg.relight,
+                    config=_localize_config(cfg, altitude_m), out=path, relight=cfg.relight,
                     query_sun=(sun.elevation_deg, sun.azimuth_deg) if cfg.relight else None, **prior)
 
 

@@ -81,7 +81,7 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
     inputs = read_inputs(query, map_path, camera, dtm, prior, yaw_prior_deg, out, viz, cfg, tilt_prior_deg)
     cam, grid = inputs.camera, inputs.grid
     area = search_area(grid, None if prior is None else prior[:2], cfg.search_size_m, prior_sigma)
-    windows = layout_windows(grid, area, window_shape(cam.width, cam.height, cfg.window_width_px), cfg.window_overlap)
+    windows = layout_windows(grid, area, window_shape(cam.width, cam.height, cfg.window_px(grid.res)), cfg.window_overlap)
     suns = relight_suns(relight, map_sun, query_sun, inputs, cfg.relight_config)
     # a relit area reaches past the windows: cast shadows and the relight's filters come in from outside
     box = windows_box(grid, windows, 0 if suns is None else int(math.ceil(cfg.relight_margin_m / grid.res)))

@@ -14,6 +14,7 @@ keep the defaults.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import tomllib
 from dataclasses import dataclass, field
@@ -30,7 +31,10 @@ class LocalizeConfig:
     """Pipeline settings; the defaults are the paper's (see shared/facts/loftr_geoloftr.md)."""
 
     search_size_m: float = 1000.0  # side of the square search area around a prior
-    window_width_px: int = 1024  # map window width in map pixels; height follows the query aspect
+    # map window width on the ground, metres: the paper's 1024 px windows on HiRISE's 0.25 m/px, so that a map
+    # of any resolution is cut at the scale the learned matchers were trained at (a 0.5 m/px map in
+    # 1024 px windows halves that scale, and LoFTR / Geo-LoFTR find no inliers); height follows the query aspect
+    window_width_m: float = 256.0
     window_overlap: float = 0.10
     resize_long_side: int = 640  # query and windows are resized to this long side before matching
     max_invalid_elevation: float = 0.10  # skip windows with at least this fraction of NaN elevation
@@ -58,6 +62,12 @@ class LocalizeConfig:
     relight_margin_m: float = RelightConfig().reach_m  # relight this much map around the windows: cast
     # shadows and the relight's filters reach in from outside the area (16 m at the defaults)
     relight_config: RelightConfig = field(default_factory=RelightConfig)
+
+    def window_px(self, map_res_m: float) -> int:
+        """The map window's width in pixels of a map at `map_res_m` metres per pixel (at least 64)."""
+        if not (math.isfinite(self.window_width_m) and self.window_width_m > 0):
+            raise UserError(f"window_width_m = {self.window_width_m}: must be a finite number of metres > 0")
+        return max(64, int(round(self.window_width_m / map_res_m)))
 
     def for_matcher(self, m) -> LocalizeConfig:
         """These settings with the fields left to the matcher (None) taken from `m`: what a result records."""
@@ -98,6 +108,7 @@ def config_from_dict(values: dict, where: str) -> LocalizeConfig:
     if cfg.accept not in ACCEPT_LEVELS:
         raise UserError(f"{where}: accept = {cfg.accept!r}: choose one of {', '.join(ACCEPT_LEVELS)}")
     cfg.relight_config.validate()
+    cfg.window_px(1.0)  # its range, checked here so a bad file fails before any work
     return cfg
 
 
