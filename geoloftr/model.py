@@ -97,12 +97,17 @@ class GeoMerger(nn.Module):
                 nn.init.xavier_uniform_(p)
         self.gate = nn.Parameter(torch.zeros(1)) if residual else None
 
-    def forward(self, feat: Tensor, depth: Tensor, mask: Tensor | None = None) -> Tensor:
-        """Tokens [B, N, d] of the map and of its depth (same cells) -> merged tokens [B, N, d]."""
+    def forward(self, feat: Tensor, depth: Tensor, mask: Tensor | None = None,
+                ungated: Tensor | None = None) -> Tensor:
+        """Tokens [B, N, d] of the map and of its depth (same cells) -> merged tokens [B, N, d]; the windows
+        flagged in `ungated` [B] (bool) get the merged tokens alone, as without a gate."""
         a = self.encoder_layer_cross_1(feat, depth, mask, mask)
         b = self.encoder_layer_cross_2(depth, feat, mask, mask)
         merged = self.norm(self.mlp(torch.cat([a, b], dim=-1)))
-        return merged if self.gate is None else feat + self.gate * merged
+        if self.gate is None:
+            return merged
+        gated = feat + self.gate * merged
+        return gated if ungated is None else torch.where(ungated.view(-1, 1, 1), merged, gated)
 
 
 class LoFTR(nn.Module):
@@ -142,8 +147,9 @@ class LoFTR(nn.Module):
         """Query side: {'coarse': [B, Cc, H/8, W/8] position-encoded, 'fine': [B, Cf, H/2, W/2], 'mask_c'?}."""
         return self._encode(image, mask, "query image")
 
-    def encode_map(self, image: Tensor, depth: Tensor | None = None, mask: Tensor | None = None) -> dict[str, Tensor]:
-        """Map side, same layout as `encode_query` (LoFTR ignores `depth`)."""
+    def encode_map(self, image: Tensor, depth: Tensor | None = None, mask: Tensor | None = None,
+                   depth_only: Tensor | None = None) -> dict[str, Tensor]:
+        """Map side, same layout as `encode_query` (LoFTR ignores `depth` and `depth_only`)."""
         return self._encode(image, mask, "map image")
 
     # -- joint stage ----------------------------------------------------------------------------
@@ -214,7 +220,7 @@ class LoFTR(nn.Module):
     def forward(self, batch: dict) -> dict:
         """batch: image0 (query), image1 (map window), depth1 (Geo-LoFTR), optional mask0, mask1, spv_*."""
         query = self.encode_query(batch["image0"], batch.get("mask0"))
-        window = self.encode_map(batch["image1"], batch.get("depth1"), batch.get("mask1"))
+        window = self.encode_map(batch["image1"], batch.get("depth1"), batch.get("mask1"), batch.get("depth_only1"))
         return self.match(query, window, batch)
 
 
@@ -229,8 +235,10 @@ class GeoLoFTR(LoFTR):
         self.geo_merger_coarse = GeoMerger(config.coarse_d, config.coarse_nhead, config.merger_residual)
         self.geo_merger_fine = GeoMerger(config.fine_d, config.fine_nhead, config.merger_residual)
 
-    def encode_map(self, image: Tensor, depth: Tensor | None = None, mask: Tensor | None = None) -> dict[str, Tensor]:
-        """Map side: both backbones, coarse merger on position-encoded features, fine merger on 1/2 features."""
+    def encode_map(self, image: Tensor, depth: Tensor | None = None, mask: Tensor | None = None,
+                   depth_only: Tensor | None = None) -> dict[str, Tensor]:
+        """Map side: both backbones, coarse merger on position-encoded features, fine merger on 1/2 features;
+        windows flagged in `depth_only` [B] (training, image blanked) pass the mergers ungated."""
         mask, mask_c = self._side(image, mask, "map image")
         if depth is None:
             raise UserError("Geo-LoFTR needs the map window's depth (normalised by its maximum) beside the map image")
@@ -243,8 +251,9 @@ class GeoLoFTR(LoFTR):
             _tokens(self.pos_encoding(feat_c)),
             _tokens(self.pos_encoding(dep_c)),
             None if mask_c is None else mask_c.flatten(1),
+            depth_only,
         )
-        fine = self.geo_merger_fine(_tokens(feat_f), _tokens(dep_f), mask_f)
+        fine = self.geo_merger_fine(_tokens(feat_f), _tokens(dep_f), mask_f, depth_only)
         feats = {"coarse": _unflatten(coarse, feat_c.shape[2:]), "fine": _unflatten(fine, feat_f.shape[2:])}
         if mask_c is not None:
             feats["mask_c"] = mask_c

@@ -39,6 +39,10 @@ class TrainConfig:
     # gated mergers of a Geo-LoFTR made from a LoFTR otherwise stay closed where cells are matched, as
     # the image already explains the training loss; a blank map image forces matching through depth
     map_image_dropout: float = 0.0
+    # those windows bypass the gates (their map features are the mergers' output alone): a gate that starts
+    # closed scales its depth branch's gradient by its own value, so the branch never learns to help and
+    # the gate never opens (docs/models.md, session 9); off: the blanked windows stay gated (stage 3)
+    ungated_dropout: bool = False
     # Geo-LoFTR's depth I_C (geoloftr.triplet_dataset.DEPTH_INPUTS): the product DTM's, or the true
     # surface's, an oracle that measures what a DTM resolving every rock would buy (never for flight)
     depth_input: str = "product"
@@ -82,6 +86,8 @@ class TrainConfig:
             raise UserError(f"--depth-input {self.depth_input!r}: choose one of {', '.join(DEPTH_INPUTS)}")
         if self.depth_input != "product" and self.model != "geoloftr":
             raise UserError("--depth-input needs --model geoloftr: LoFTR sees no depth")
+        if self.ungated_dropout and not self.map_image_dropout:
+            raise UserError("--ungated-dropout acts on the windows --map-image-dropout blanks; give both")
         if self.map_image_dropout and self.model != "geoloftr":
             raise UserError("--map-image-dropout needs --model geoloftr: LoFTR has no depth to match through")
         if self.weight_decay < 0 or self.clip <= 0:
@@ -127,14 +133,18 @@ def param_groups(model: torch.nn.Module, cfg: TrainConfig) -> list[dict]:
     return groups + ([{"params": gates, "lr": gate_lr, "weight_decay": 0.0}] if gates else []) + tail
 
 
-def drop_map_images(batch: dict, fraction: float) -> dict:
+def drop_map_images(batch: dict, fraction: float, ungated: bool = False) -> dict:
     """The batch with each map window's image blanked (zeros) with probability `fraction`, its depth
-    kept; draws from torch's global RNG, which a resumed run restores."""
+    kept; with `ungated`, `depth_only1` flags those windows for the mergers to pass ungated. Draws from
+    torch's global RNG, which a resumed run restores."""
     if fraction <= 0:
         return batch
     image1 = batch["image1"]
     drop = torch.rand(image1.shape[0], device=image1.device) < fraction
-    return {**batch, "image1": torch.where(drop.view(-1, *[1] * (image1.dim() - 1)), torch.zeros_like(image1), image1)}
+    out = {**batch, "image1": torch.where(drop.view(-1, *[1] * (image1.dim() - 1)), torch.zeros_like(image1), image1)}
+    if ungated:
+        out["depth_only1"] = drop
+    return out
 
 
 def lr_factor(step: int, cfg: TrainConfig) -> float:

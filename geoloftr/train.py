@@ -386,7 +386,7 @@ def _run(cfg: TrainConfig, ckpt: dict | None, out: Path, d: _Dist, train_set, va
             except StopIteration:
                 batches = None
                 continue
-            batch = drop_map_images(_to(batch, d.device), cfg.map_image_dropout)
+            batch = drop_map_images(_to(batch, d.device), cfg.map_image_dropout, cfg.ungated_dropout)
             gt = supervise(batch)
             with amp_ctx():
                 result = net({**batch, **gt})

@@ -159,12 +159,38 @@ def test_map_image_dropout_blanks_whole_map_images_and_keeps_their_depth():
     torch.manual_seed(0)
     batch = {"image0": torch.rand(64, 1, 8, 8), "image1": torch.rand(64, 1, 8, 8) + 0.1,
              "depth1": torch.rand(64, 1, 8, 8)}
+    torch.manual_seed(1)
     out = drop_map_images(batch, 0.5)
     blank = out["image1"].flatten(1).amax(1) == 0
     assert 16 < int(blank.sum()) < 48  # about half, each image wholly blank or untouched
     assert torch.equal(out["image1"][~blank], batch["image1"][~blank])
     assert out["depth1"] is batch["depth1"] and out["image0"] is batch["image0"]
     assert drop_map_images(batch, 0.0) is batch
+    assert "depth_only1" not in out
+    torch.manual_seed(1)
+    flagged = drop_map_images(batch, 0.5, ungated=True)  # the same draws: the same windows, now flagged
+    assert torch.equal(flagged["depth_only1"], blank) and torch.equal(flagged["image1"], out["image1"])
+
+
+def test_ungated_dropout_gives_the_depth_branch_a_gradient_through_closed_gates():
+    """With gates at 0 a depth-only window's loss reaches no depth-branch weight; ungated, it does, and the
+    flagged windows' map features are the mergers' output alone."""
+    from geoloftr.model import build_model
+
+    torch.manual_seed(0)
+    model = build_model("geoloftr", dataclasses.replace(get_config("tiny"), merger_residual=True)).train()
+    img, dep = torch.rand(2, 1, 64, 64), torch.rand(2, 1, 64, 64)
+    flags = torch.tensor([True, False])
+    for depth_only, reaches in ((None, False), (flags, True)):
+        model.zero_grad()
+        f = model.encode_map(img, dep, depth_only=depth_only)
+        (f["coarse"][0].square().mean() + f["fine"][0].square().mean()).backward()
+        grad = sum(float(p.grad.abs().sum()) for p in model.backbone_depth.parameters() if p.grad is not None)
+        assert (grad > 0) == reaches, (depth_only, grad)
+    with torch.no_grad():
+        gated, ungated = model.encode_map(img, dep), model.encode_map(img, dep, depth_only=flags)
+    assert torch.equal(gated["coarse"][1], ungated["coarse"][1])  # the unflagged window keeps its gated features
+    assert not torch.allclose(gated["coarse"][0], ungated["coarse"][0])
 
 
 def test_augment_is_deterministic_and_bounded():
@@ -264,6 +290,7 @@ def _cli(args: list[str]):
     (["--gate-lr", "-1"], "--gate-lr -1.0: must be a positive number"),
     (["--map-image-dropout", "1"], "--map-image-dropout 1.0: must lie in [0, 1)"),
     (["--model", "loftr", "--map-image-dropout", "0.5"], "needs --model geoloftr"),
+    (["--ungated-dropout"], "--ungated-dropout acts on the windows --map-image-dropout blanks"),
 ])
 def test_bad_options(triplets, tmp_path, extra, message):
     res = _cli(["--triplets", str(triplets), "--out", str(tmp_path / "r"), *extra])

@@ -28,6 +28,7 @@ def register(app: typer.Typer) -> None:
         gate_lr: float = typer.Option(None, "--gate-lr", help="Peak learning rate of Geo-LoFTR's merger gates (scalars; default: the depth branch's rate). A closed gate opens by about this much per step."),
         backbone_lr_scale: float = typer.Option(1.0, "--backbone-lr-scale", help="Multiply --lr by this for ALIKED's pretrained blocks when --config trains them (aliked-tuned), e.g. 0.1."),
         map_image_dropout: float = typer.Option(0.0, "--map-image-dropout", help="Fraction (0-1) of training map windows Geo-LoFTR sees by depth alone (image blanked), so matching learns to go through depth."),
+        ungated_dropout: bool = typer.Option(False, "--ungated-dropout", help="The windows --map-image-dropout blanks pass Geo-LoFTR's gated mergers ungated, so the depth branch gets a full gradient (a closed gate scales it by the gate's value)."),
         depth_input: str = typer.Option("product", "--depth-input", help="Geo-LoFTR's depth input I_C: product (the triplets' product DTM, what a flight has) or truth (the renderer's true surface: an oracle experiment measuring what a DTM that resolves every rock would buy; such weights are refused by localize)."),
         warmup: int = typer.Option(None, "--warmup", help="Linear warm-up in steps (default: min(1875, steps/20))."),
         decay: str = typer.Option("cosine", "--decay", help="After warm-up: cosine (to 0) or step (x0.5 at 8,12,16,20,24/30 of the run)."),
@@ -53,7 +54,7 @@ def register(app: typer.Typer) -> None:
         cfg = TrainConfig(
             triplets=str(triplets), out=str(out_dir), model=model, config=config,
             init=None if init is None else str(init), steps=steps, batch=batch, lr=lr, geo_lr_scale=geo_lr_scale,
-            map_image_dropout=map_image_dropout, depth_input=depth_input, gate_lr=gate_lr, backbone_lr_scale=backbone_lr_scale, warmup=warmup,
+            map_image_dropout=map_image_dropout, ungated_dropout=ungated_dropout, depth_input=depth_input, gate_lr=gate_lr, backbone_lr_scale=backbone_lr_scale, warmup=warmup,
             decay=decay, val_every=val_every, ckpt_every=ckpt_every, val_fraction=val_fraction,
             val_max=val_max, augment=augment, seed=seed, workers=workers, resume=resume, stop_at=stop_at,
         )
