@@ -6,10 +6,11 @@ pose, what a user needs to judge it:
   reprojection RMS, how many map windows contribute inliers, the runner-up (inliers of a second
   RANSAC on the matches the pose did not explain: a repetitive or badly lit map offers two poses), the
   camera's height above the ground under it, its tilt from nadir, and whether PnP was given the
-  attitude (`--tilt-prior`: a pose that must agree with gravity is rarely a chance one).
+  attitude (`--tilt-prior`: a pose that must agree with gravity is rarely a chance one), and the
+  position's 1-sigma radius from the covariance below (`position_sigma_m`).
 - `position_covariance_m2`: the 3x3 covariance of the camera centre from the Gauss-Newton normal
   equations of the reprojection error at the inliers (6 pose parameters), scaled by the residual
-  variance: what the pixels alone say, a lower bound when the matches are biased.
+  variance, plus the attitude prior when PnP was given one: a lower bound when the matches are biased.
 - `confidence`: the probability that the pose is within 5 m of the truth given its evidence, a logistic
   model fitted on benchmark renders under changed suns (`mars-mbl bench accept`, `acceptance.json`).
 - Acceptance (`judge`): plausibility (height above the ground in the flight range, tilt, inside the
@@ -52,6 +53,11 @@ class Plausibility:
     # inliers must span this share of the query: from a patch the pose is ill-conditioned (of 305
     # benchmark poses, 8 of the 21 more than 5 m off fell below 2%, and 1 of the 284 right ones)
     min_hull_share: float = 0.02
+    # a 6-DoF pose whose own covariance puts its centre this far off (1-sigma radius, m) cannot promise
+    # 5 m: the covariance is a lower bound when relighting or the DTM bias the matches. Of 796 benchmark
+    # 6-DoF poses marked ok, the 4 above 1.5 m include 2 wrong ones (5.4 and 8.2 m, site 102) and none
+    # within 1 m. With the attitude the covariance takes the prior in; no cap is calibrated for it yet
+    max_position_sigma_m: float = 1.5
 
 
 def confidence_features(ev: dict) -> np.ndarray:
@@ -65,12 +71,27 @@ def confidence_features(ev: dict) -> np.ndarray:
         math.log((n + 1.0) / (float(ev.get("runner_up_inliers") or 0) + 1.0)),
         math.log(float(ev.get("windows_with_inliers") or 0) + 1.0),
         1.0 if ev.get("attitude_prior") else 0.0,
+        # a 6-DoF pose's own position uncertainty: a nadir view trades tilt against position, so many
+        # inliers can still leave metres of slack; with the attitude known that trade is gone (0 here)
+        0.0 if ev.get("attitude_prior") else math.log(_sigma_or_degenerate(ev.get("position_sigma_m")) + 0.05),
     ])
+
+
+def _sigma_or_degenerate(sigma: float | None) -> float:
+    return DEGENERATE_SIGMA_M if sigma is None else float(sigma)
+
+
+DEGENERATE_SIGMA_M = 10.0  # what a pose whose covariance could not be computed counts as
+
+
+def position_sigma(cov) -> float | None:
+    """sqrt(trace) of a position covariance (m): the camera centre's 1-sigma error radius; None with none."""
+    return None if cov is None else round(float(np.sqrt(max(np.trace(np.asarray(cov, float)), 0.0))), 4)
 
 
 FEATURES = ("log inliers", "inlier ratio", "hull share", "log(reprojection RMS px + 0.05)",
             "log((inliers + 1) / (runner-up inliers + 1))", "log(windows with inliers + 1)",
-            "attitude prior given (PnP knew gravity)")
+            "attitude prior given (PnP knew gravity)", "log(position sigma m + 0.05), 6-DoF poses only")
 
 
 @cache
@@ -122,6 +143,12 @@ def implausible(ev: dict, plausible: Plausibility = Plausibility()) -> str | Non
     if ev["hull_share"] < plausible.min_hull_share:
         return (f"ill-conditioned pose: its inliers span {ev['hull_share']:.1%} of the query (at least "
                 f"{plausible.min_hull_share:.0%})")
+    sigma = ev.get("position_sigma_m", 0.0)
+    if not ev.get("attitude_prior") and (sigma is None or sigma > plausible.max_position_sigma_m):
+        return ("uncertain pose: " + ("its covariance is degenerate" if sigma is None else
+                f"its position's 1-sigma radius is {sigma:.2f} m") +
+                f" (at most {plausible.max_position_sigma_m:g} m without the attitude; --tilt-prior removes the "
+                "trade of tilt against position)")
     return None
 
 
@@ -181,9 +208,11 @@ def _residuals(params: np.ndarray, obj: np.ndarray, uv: np.ndarray, K: np.ndarra
 
 
 def position_covariance(R_world_from_cam: np.ndarray, center_world: np.ndarray, pts_world: np.ndarray,
-                        uv: np.ndarray, camera: PinholeCamera) -> np.ndarray | None:
-    """3x3 covariance (m^2) of the camera centre from the inliers' reprojection errors (None when
-    the problem is degenerate: fewer than 4 points or a singular normal matrix)."""
+                        uv: np.ndarray, camera: PinholeCamera, tilt_sigma_deg: float | None = None) -> np.ndarray | None:
+    """3x3 covariance (m^2) of the camera centre from the inliers' reprojection errors, and with
+    `tilt_sigma_deg` the attitude prior PnP was given (gravity known to that accuracy: what resolves a
+    nadir view's trade of tilt against position). None when the problem is degenerate: fewer than 4
+    points or a singular normal matrix."""
     n = len(uv)
     if n < 4:
         return None
@@ -200,17 +229,41 @@ def position_covariance(R_world_from_cam: np.ndarray, center_world: np.ndarray, 
         J[:, k] = (_residuals(p0 + d, obj, uv, camera.K) - _residuals(p0 - d, obj, uv, camera.K)) / (2 * h)
     dof = max(len(r0) - 6, 1)
     sigma2 = float(r0 @ r0) / dof
+    info = J.T @ J / max(sigma2, 1e-12)
+    if tilt_sigma_deg is not None:
+        info += _gravity_information(p0[:3], math.radians(tilt_sigma_deg))
     try:
-        cov = np.linalg.inv(J.T @ J) * sigma2
+        cov = np.linalg.inv(info)
     except np.linalg.LinAlgError:
         return None
     return cov[3:, 3:]
 
 
+def _gravity_information(rvec: np.ndarray, sigma_rad: float) -> np.ndarray:
+    """6x6 information of a gravity direction known to `sigma_rad` in the camera frame: the two components
+    of the camera's down vector across itself, as functions of the rotation (the centre is free)."""
+    def down(r):
+        R, _ = cv2.Rodrigues(r)
+        return R @ np.array([0.0, 0.0, -1.0])
+
+    g = down(rvec)
+    a = np.cross(g, [1.0, 0.0, 0.0] if abs(g[0]) < 0.9 else [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    axes = np.stack([a, np.cross(g, a)])
+    Jp = np.zeros((2, 6))
+    for k in range(3):
+        d = np.zeros(3)
+        d[k] = 1e-6
+        Jp[:, k] = axes @ (down(rvec + d) - down(rvec - d)) / 2e-6
+    return Jp.T @ Jp / sigma_rad**2
+
+
 def pose_evidence(pnp, pts_world: np.ndarray, uv: np.ndarray, owner: np.ndarray, camera: PinholeCamera,
-                  reproj_px: float, ground_z: float | None, gravity_cam: np.ndarray | None = None) -> dict:
+                  reproj_px: float, ground_z: float | None, gravity_cam: np.ndarray | None = None,
+                  position_sigma_m: float | None = None) -> dict:
     """The evidence of the module docstring for a solved pose (`pnp.ok` or a refused one with a pose);
-    `gravity_cam`: the IMU's gravity direction the pose was solved with, if any."""
+    `gravity_cam`: the IMU's gravity direction the pose was solved with, if any; `position_sigma_m`:
+    `position_sigma` of its covariance (None: degenerate)."""
     inl = np.asarray(pnp.inliers, bool)
     per_window = np.bincount(owner[inl], minlength=int(owner.max()) + 1) if inl.any() else np.zeros(1, int)
     R = np.asarray(pnp.R_world_from_cam, float)
@@ -225,6 +278,7 @@ def pose_evidence(pnp, pts_world: np.ndarray, uv: np.ndarray, owner: np.ndarray,
         "tilt_deg": round(tilt, 3),
         "altitude_above_ground_m": None if ground_z is None else round(float(pnp.center_world[2] - ground_z), 3),
         "attitude_prior": gravity_cam is not None,
+        "position_sigma_m": position_sigma_m,
     }
     ev["confidence"] = round(confidence(ev), 4)
     return ev

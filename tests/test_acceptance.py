@@ -74,7 +74,8 @@ def test_hull_share_and_runner_up():
 
 def _ev(**kw):
     ev = {"num_inliers": 60, "inlier_ratio": 0.5, "hull_share": 0.4, "reprojection_rms_px": 0.6,
-          "windows_with_inliers": 3, "runner_up_inliers": 8, "tilt_deg": 1.0, "altitude_above_ground_m": 120.0}
+          "windows_with_inliers": 3, "runner_up_inliers": 8, "tilt_deg": 1.0, "altitude_above_ground_m": 120.0,
+          "position_sigma_m": 0.2}
     ev.update(kw)
     ev["confidence"] = confidence(ev)
     return ev
@@ -85,6 +86,8 @@ def _ev(**kw):
     ({"altitude_above_ground_m": 900.0}, "900.0 m above the ground"),
     ({"tilt_deg": 50.0}, "tilted 50.0 deg"),
     ({"hull_share": 0.012, "num_inliers": 300, "inlier_ratio": 0.9}, "its inliers span 1.2% of the query"),
+    ({"position_sigma_m": 1.75, "num_inliers": 300}, "its position's 1-sigma radius is 1.75 m (at most 1.5 m"),
+    ({"position_sigma_m": None}, "its covariance is degenerate"),
 ])
 def test_implausible_poses_are_refused_by_name(change, words):
     reason = judge(_ev(**change), "sift", "permissive")
@@ -125,9 +128,29 @@ def test_an_attitude_prior_is_evidence_and_old_tilt_rows_carry_it():
     from mbl.acceptance import FEATURES, confidence_features
     from mbl.bench.rows import evidence_of
 
-    assert FEATURES[-1].startswith("attitude prior")
+    k = FEATURES.index("attitude prior given (PnP knew gravity)")
     with_prior, without = confidence_features(_ev(attitude_prior=True)), confidence_features(_ev())
-    assert with_prior[-1] == 1.0 and without[-1] == 0.0 and np.array_equal(with_prior[:-1], without[:-1])
-    row = {"matcher": "geoloftr+relight+tilt", "num_inliers": 30, "ev_tilt_deg": 0.1}
-    assert evidence_of(row)["attitude_prior"] is True
+    assert with_prior[k] == 1.0 and without[k] == 0.0 and np.array_equal(with_prior[:k], without[:k])
+    row = {"matcher": "geoloftr+relight+tilt", "num_inliers": 30, "ev_tilt_deg": 0.1, "position_sigma_m": 0.7}
+    assert evidence_of(row)["attitude_prior"] is True and evidence_of(row)["position_sigma_m"] == 0.7
     assert evidence_of({**row, "matcher": "geoloftr+relight"})["attitude_prior"] is False
+
+
+def test_a_6dof_pose_is_judged_by_its_own_position_sigma_and_an_attitude_removes_the_trade():
+    """The covariance's radius is evidence for a pose PnP solved in 6 DoF (a nadir view trades tilt for
+    position); given the attitude, the covariance takes the prior in and that input is 0."""
+    from mbl.acceptance import FEATURES, confidence_features, position_sigma
+
+    k = FEATURES.index("log(position sigma m + 0.05), 6-DoF poses only")
+    assert confidence_features(_ev(position_sigma_m=1.95))[k] == pytest.approx(np.log(2.0))
+    assert confidence_features(_ev(position_sigma_m=None))[k] == pytest.approx(np.log(10.05))  # degenerate
+    assert confidence_features(_ev(position_sigma_m=1.95, attitude_prior=True))[k] == 0.0
+    R, C, pts, uv = _scene(n=60)
+    noisy = uv + np.random.default_rng(2).normal(0, 1.0, uv.shape)
+    pnp = solve_pnp(pts, noisy, CAM, reproj_px=4.0)
+    free = position_covariance(pnp.R_world_from_cam, pnp.center_world, pts, noisy, CAM)
+    known = position_covariance(pnp.R_world_from_cam, pnp.center_world, pts, noisy, CAM, tilt_sigma_deg=0.05)
+    loose = position_covariance(pnp.R_world_from_cam, pnp.center_world, pts, noisy, CAM, tilt_sigma_deg=90.0)
+    assert np.trace(known[:2, :2]) < 0.75 * np.trace(free[:2, :2])  # part of the horizontal slack was tilt
+    np.testing.assert_allclose(loose, free, rtol=0.02)  # a prior that says nothing changes nothing
+    assert position_sigma(free) == pytest.approx(np.sqrt(np.trace(free)), abs=1e-4) and position_sigma(None) is None

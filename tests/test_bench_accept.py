@@ -28,6 +28,7 @@ def _rows(n=400, seed=0):
                      "ev_reprojection_rms_px": float(rng.uniform(0.4, 1.0)), "ev_windows_with_inliers": int(rng.integers(1, 4)),
                      "ev_runner_up_inliers": int(rng.integers(0, 20)), "ev_tilt_deg": 1.0,
                      "ev_altitude_above_ground_m": 100.0, "ev_confidence": None,
+                     "position_sigma_m": float(rng.uniform(0.05, 0.4) if right else rng.uniform(0.1, 1.2)),
                      "pose_error_m": float(rng.uniform(0.1, 2.0) if right else rng.uniform(6, 300)),
                      "pose_error_xy_m": 0.0, "pose_error_z_m": 0.0, "pose_rotation_error_deg": 0.0,
                      "error_m": None, "reason": None})

@@ -31,7 +31,7 @@ import numpy as np
 from martian_cli.errors import UserError
 from martian_cli.fileio import parse_shard, read_json, write_json
 from martian_cli.layout import sidecar_of
-from mbl.acceptance import RELIGHT_SUFFIX, SFS_SUFFIX, TILT_SUFFIX
+from mbl.acceptance import RELIGHT_SUFFIX, SFS_SUFFIX, TILT_SUFFIX, position_sigma
 from mbl.cache import FeatureCache
 from mbl.gravity_pnp import imu_tilt_reading
 from mbl.matchers.base import Matcher
@@ -124,7 +124,7 @@ def make_row(exp_name: str, cond: Condition, i: int, query_meta: dict, map_name:
     ev = result.get("evidence") or {}
     row.update({f"ev_{k}": ev.get(k) for k in EVIDENCE_KEYS})
     cov = result.get("position_covariance_m2")
-    row["position_sigma_m"] = None if cov is None else float(np.sqrt(max(np.trace(np.asarray(cov, float)), 0.0)))
+    row["position_sigma_m"] = position_sigma(cov)
     # every PnP pose, accepted or refused, keeps its errors: acceptance can be recalibrated from the rows
     pose = result.get("center_world", result.get("candidate_center_world"))
     if pose is not None:

@@ -30,6 +30,7 @@ def evidence_of(row: dict) -> dict:
     """A row's evidence in localize's names (the `ev_` columns and the inlier count)."""
     ev = {k[3:]: v for k, v in row.items() if k.startswith("ev_")}
     ev["num_inliers"] = row["num_inliers"]
+    ev["position_sigma_m"] = row.get("position_sigma_m")
     if ev.get("attitude_prior") is None:  # rows older than the column: a +tilt variant had the attitude
         ev["attitude_prior"] = str(row["matcher"]).endswith(TILT_SUFFIX)
     return ev

@@ -10,7 +10,7 @@ import numpy as np
 from martian_cli.errors import UserError
 from martian_cli.frames import Grid, PinholeCamera
 
-from ..acceptance import judge, pose_evidence, position_covariance, threshold
+from ..acceptance import judge, pose_evidence, position_covariance, position_sigma, threshold
 from ..geometry import Elevation, PnPResult, solve_pnp
 from ..gravity_pnp import solve_pnp_gravity
 from .config import LocalizeConfig
@@ -81,10 +81,11 @@ def pose_fields(sol: PoseSolution, counts: dict, cam: PinholeCamera, cfg: Locali
               "windows": counts, "windows_used": used}
     pnp = sol.pnp
     if pnp.R_world_from_cam is not None:
-        fields["evidence"] = pose_evidence(pnp, sol.pts, sol.uv, owner, cam, cfg.ransac_reproj_px,
-                                           ground_z(grid, elevation, pnp.center_world), sol.gravity_cam)
         cov = position_covariance(pnp.R_world_from_cam, pnp.center_world, sol.pts[sol.inliers], sol.uv[sol.inliers],
-                                  cam)
+                                  cam, None if sol.gravity_cam is None else cfg.tilt_prior_sigma_deg)
+        fields["evidence"] = pose_evidence(pnp, sol.pts, sol.uv, owner, cam, cfg.ransac_reproj_px,
+                                           ground_z(grid, elevation, pnp.center_world), sol.gravity_cam,
+                                           position_sigma(cov))
         fields["position_covariance_m2"] = None if cov is None else [[float(f"{v:.6g}") for v in r] for r in cov]
     return fields
 
