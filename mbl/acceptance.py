@@ -73,15 +73,14 @@ def confidence_features(ev: dict) -> np.ndarray:
         1.0 if ev.get("attitude_prior") else 0.0,
         # a 6-DoF pose's own position uncertainty: a nadir view trades tilt against position, so many
         # inliers can still leave metres of slack; with the attitude known that trade is gone (0 here)
-        0.0 if ev.get("attitude_prior") else math.log(_sigma_or_degenerate(ev.get("position_sigma_m")) + 0.05),
+        0.0 if ev.get("attitude_prior") else math.log(_sigma(ev) + 0.05),
     ])
 
 
-def _sigma_or_degenerate(sigma: float | None) -> float:
-    return DEGENERATE_SIGMA_M if sigma is None else float(sigma)
-
-
-DEGENERATE_SIGMA_M = 10.0  # what a pose whose covariance could not be computed counts as
+def _sigma(ev: dict) -> float:
+    """The evidence's position sigma (m); a degenerate covariance (None) counts as 10 m."""
+    sigma = ev.get("position_sigma_m")
+    return 10.0 if sigma is None else float(sigma)
 
 
 def position_sigma(cov) -> float | None:

@@ -67,8 +67,8 @@ def depth_use(checkpoint: Path, triplets: Path, split: str = "val", max_pairs: i
                       "matches_per_pair": sum(x["matches"] for x in s) / n}
         print(name, rows[name], flush=True)
     shares = merger_shares(m.model, [ds[i] for i in idx[:16]])
-    gates = {k: float(getattr(m.model, f"geo_merger_{k}").gate.item())
-             if getattr(m.model, f"geo_merger_{k}").gate is not None else None for k in ("coarse", "fine")}
+    mergers = {"coarse": m.model.geo_merger_coarse, "fine": m.model.geo_merger_fine}
+    gates = {k: None if g.gate is None else float(g.gate.item()) for k, g in mergers.items()}  # None: ungated
     return {"checkpoint": str(checkpoint), "triplets": str(triplets), "split": split, "pairs": len(idx),
             "depth_input": m.depth_input, "precision": rows, "mergers": shares, "gates": gates}
 
