@@ -108,7 +108,10 @@ def config_from_dict(values: dict, where: str) -> LocalizeConfig:
     if cfg.accept not in ACCEPT_LEVELS:
         raise UserError(f"{where}: accept = {cfg.accept!r}: choose one of {', '.join(ACCEPT_LEVELS)}")
     cfg.relight_config.validate()
-    cfg.window_px(1.0)  # its range, checked here so a bad file fails before any work
+    try:
+        cfg.window_px(1.0)  # its range, checked here so a bad file fails before any work
+    except UserError as exc:
+        raise UserError(f"{where}: {exc}") from None
     return cfg
 
 
