@@ -32,7 +32,7 @@ import numpy as np
 from martian_cli.errors import UserError
 from martian_cli.frames import PinholeCamera
 
-from .gravity_pnp import best_gravity_pose
+from .gravity_pnp import best_gravity_pose, solve_pnp_level_seed
 
 CALIBRATION_FILE = Path(__file__).with_name("acceptance.json")
 ACCEPT_LEVELS = ("strict", "default", "permissive")
@@ -193,22 +193,29 @@ def hull_share(uv: np.ndarray, width: int, height: int) -> float:
 
 
 def runner_up_inliers(pts_world: np.ndarray, uv: np.ndarray, inliers: np.ndarray, camera: PinholeCamera,
-                      reproj_px: float, iterations: int = 300, gravity_cam: np.ndarray | None = None) -> int:
+                      reproj_px: float, iterations: int = 300, gravity_cam: np.ndarray | None = None,
+                      level_seed_px: float = 0.0) -> int:
     """Inliers of the best pose among the matches the first pose did not explain (0 when too few), by
-    the same solver: with the gravity direction when the first pose had it."""
+    the same solver: with the gravity direction when the first pose had it, else cv2's RANSAC and, with
+    `level_seed_px`, the level-seeded one (`mbl.localize.pose.free_pose`), the larger count."""
     rest = ~inliers
     if rest.sum() < 6:
         return 0
     obj = pts_world[rest] - pts_world[rest].mean(axis=0)
+    uv_rest = uv[rest].astype(np.float64)
     if gravity_cam is not None:
-        return best_gravity_pose(obj, uv[rest].astype(np.float64), camera.K, gravity_cam, iterations, reproj_px)[0]
+        return best_gravity_pose(obj, uv_rest, camera.K, gravity_cam, iterations, reproj_px)[0]
+    seeded = 0
+    if level_seed_px > 0:
+        res = solve_pnp_level_seed(obj, uv_rest, camera, level_seed_px, iterations, reproj_px, min_inliers=6)
+        seeded = int(np.count_nonzero(res.inliers)) if res.inliers is not None else 0
     try:
-        found, _, _, idx = cv2.solvePnPRansac(obj, uv[rest].astype(np.float64), camera.K, None,
+        found, _, _, idx = cv2.solvePnPRansac(obj, uv_rest, camera.K, None,
                                               iterationsCount=iterations, reprojectionError=reproj_px,
                                               confidence=0.99, flags=cv2.SOLVEPNP_SQPNP)
     except cv2.error:
-        return 0
-    return int(len(idx)) if found and idx is not None else 0
+        return seeded
+    return max(seeded, int(len(idx)) if found and idx is not None else 0)
 
 
 def _residuals(params: np.ndarray, obj: np.ndarray, uv: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -308,10 +315,11 @@ def attitude_check(free_pnp, gravity_cam: np.ndarray) -> dict:
 
 def pose_evidence(pnp, pts_world: np.ndarray, uv: np.ndarray, owner: np.ndarray, camera: PinholeCamera,
                   reproj_px: float, ground_z: float | None, gravity_cam: np.ndarray | None = None,
-                  position_sigma_m: float | None = None) -> dict:
+                  position_sigma_m: float | None = None, level_seed_px: float = 0.0) -> dict:
     """The evidence of the module docstring for a solved pose (`pnp.ok` or a refused one with a pose);
     `gravity_cam`: the IMU's gravity direction the pose was solved with, if any; `position_sigma_m`:
-    `position_sigma` of its covariance (None: degenerate)."""
+    `position_sigma` of its covariance (None: degenerate); `level_seed_px`: the free solver's seed
+    threshold, so the runner-up is sought as the pose was."""
     inl = np.asarray(pnp.inliers, bool)
     per_window = np.bincount(owner[inl], minlength=int(owner.max()) + 1) if inl.any() else np.zeros(1, int)
     R = np.asarray(pnp.R_world_from_cam, float)
@@ -322,7 +330,8 @@ def pose_evidence(pnp, pts_world: np.ndarray, uv: np.ndarray, owner: np.ndarray,
         "hull_share": round(hull_share(uv[inl], camera.width, camera.height), 4),
         "reprojection_rms_px": round(float(pnp.rms_px), 4),
         "windows_with_inliers": int(np.count_nonzero(per_window >= 3)),
-        "runner_up_inliers": runner_up_inliers(pts_world, uv, inl, camera, reproj_px, gravity_cam=gravity_cam),
+        "runner_up_inliers": runner_up_inliers(pts_world, uv, inl, camera, reproj_px, gravity_cam=gravity_cam,
+                                               level_seed_px=level_seed_px),
         "tilt_deg": round(tilt, 3),
         "altitude_above_ground_m": None if ground_z is None else round(float(pnp.center_world[2] - ground_z), 3),
         "attitude_prior": gravity_cam is not None,

@@ -6,6 +6,10 @@ pairs finds the pose at inlier ratios where the 6-DoF solver's larger samples al
 pooled over a 1 km search area, a learned matcher under a moved sun sends PnP 7-17% matches within 3 px
 of the truth (docs/results.md). The pose is then refined in all six degrees of freedom on its inliers,
 the attitude held to the IMU's within its standard deviation, so a noisy IMU does not override the image.
+
+Without an IMU the same pairs still help a camera that looks about straight down (a helicopter's
+navigation camera): `solve_pnp_level_seed` takes the level camera's best pose at a looser threshold as
+the seed of a six-degree-of-freedom refinement with no attitude term.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from martian_cli.frames import PinholeCamera
 from .geometry import PnPResult, pnp_inputs, pnp_result
 
 DOWN = np.array([0.0, 0.0, -1.0])
+NADIR_GRAVITY = np.array([0.0, 0.0, 1.0])  # gravity in the frame of a camera looking straight down (its +z)
 _CHUNK = 256  # hypotheses scored at once (memory: CHUNK x matches x 3 floats)
 
 
@@ -94,9 +99,10 @@ def _prior_residuals(x, X, uv, K, g, weight):
     return np.concatenate([np.nan_to_num(r, nan=1e3).ravel(), weight * (R.T @ DOWN - g)])
 
 
-def _refine(X, uv, K, R_wc, C, g, sigma_deg: float, reproj_px: float, inl: np.ndarray, rounds: int = 3):
-    """Six degrees of freedom on the inliers (robust, in pixels) plus the attitude prior (radians / sigma)."""
-    weight = 1.0 / np.radians(sigma_deg)
+def _refine(X, uv, K, R_wc, C, g, sigma_deg: float | None, reproj_px: float, inl: np.ndarray, rounds: int = 3):
+    """Six degrees of freedom on the inliers (robust, in pixels) plus the attitude prior (radians / sigma;
+    sigma None: no prior, the attitude is the image's alone)."""
+    weight = 0.0 if sigma_deg is None else 1.0 / np.radians(sigma_deg)
     for _ in range(rounds):
         x0 = np.concatenate([cv2.Rodrigues(R_wc)[0].ravel(), C])
         x = least_squares(_prior_residuals, x0, loss="huber", f_scale=reproj_px,
@@ -146,6 +152,36 @@ def solve_pnp_gravity(pts_world: np.ndarray, uv: np.ndarray, camera: PinholeCame
                                 f"(need {min_inliers})")
     inl = _errors(R_best[None], C_best[None], X, uv, K)[0] <= reproj_px
     R_wc, C, inl = _refine(X, uv, K, R_best, C_best, g, sigma_deg, reproj_px, inl)
+    if inl.sum() < min_inliers:
+        return PnPResult(False, f"only {int(inl.sum())} inliers after refinement (need {min_inliers})")
+    return pnp_result(R_wc, C + origin, pts_world, inl, _errors(R_wc[None], C[None], X, uv, K)[0])
+
+
+def solve_pnp_level_seed(pts_world: np.ndarray, uv: np.ndarray, camera: PinholeCamera, seed_px: float,
+                         iterations: int = 1000, reproj_px: float = 1.5, min_inliers: int = 12,
+                         seed: int = 0) -> PnPResult:
+    """Six-DoF PnP without an IMU for a camera that looks about straight down: the two-point RANSAC of a
+    level camera, at the looser threshold `seed_px`, finds the matches that agree with one pose (a tilt
+    of 15 deg moves a 640 px query's points by a few pixels once heading and position absorb it); the
+    pose is then refined in all six degrees of freedom, with no attitude term, as the threshold halves
+    down to `reproj_px`. cv2's RANSAC draws five matches at a time, which at the 2-5% inlier ratios of a
+    learned matcher under a moved sun almost never come out clean (docs/results.md, session 11)."""
+    pts_world, uv, short = pnp_inputs(pts_world, uv, min_inliers)
+    if short:
+        return short
+    origin = pts_world.mean(axis=0)
+    X = pts_world - origin
+    K = camera.K
+    n, R_wc, C = best_gravity_pose(X, uv, K, NADIR_GRAVITY, iterations, seed_px, seed)
+    if R_wc is None or n < min_inliers:
+        return PnPResult(False, f"RANSAC-PnP found only {n} inliers of {len(uv)} matches (need {min_inliers})")
+    threshold = seed_px
+    while True:
+        inl = _errors(R_wc[None], C[None], X, uv, K)[0] <= threshold
+        R_wc, C, inl = _refine(X, uv, K, R_wc, C, NADIR_GRAVITY, None, threshold, inl, rounds=2)
+        if threshold <= reproj_px or inl.sum() < 4:
+            break
+        threshold = max(reproj_px, threshold / 2)
     if inl.sum() < min_inliers:
         return PnPResult(False, f"only {int(inl.sum())} inliers after refinement (need {min_inliers})")
     return pnp_result(R_wc, C + origin, pts_world, inl, _errors(R_wc[None], C[None], X, uv, K)[0])

@@ -96,6 +96,21 @@ def test_hull_share_and_runner_up():
     assert cv2.__version__  # OpenCV's RANSAC is what both use
 
 
+def test_runner_up_is_sought_as_the_level_seeded_pose_was():
+    """A second place (80 matches) hidden among 700 wrong ones: cv2's RANSAC misses it, the level seed (what found
+    the first pose when the matches are this poor) does not, so confidence is not inflated."""
+    _, _, pts, uv = _scene(n=120)
+    _, _, pts2, uv2 = _scene(n=80, seed=4)
+    rng = np.random.default_rng(5)
+    junk_pts = pts2.mean(axis=0) + np.column_stack([rng.uniform(-300, 300, (700, 2)), rng.normal(0, 2, 700)])
+    pts_all = np.concatenate([pts, pts2 + np.array([300.0, 0.0, 0.0]), junk_pts])
+    uv_all = np.concatenate([uv, uv2, rng.uniform(0, 480, (700, 2))])
+    inl = np.zeros(len(uv_all), bool)
+    inl[:120] = True
+    assert runner_up_inliers(pts_all, uv_all, inl, CAM, 1.5) < 12
+    assert runner_up_inliers(pts_all, uv_all, inl, CAM, 1.5, level_seed_px=12.0) >= 70
+
+
 # ------------------------------------------------------------------ acceptance and its calibration
 
 def _ev(**kw):

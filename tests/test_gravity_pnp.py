@@ -1,14 +1,17 @@
 """PnP with the gravity direction known (mbl.gravity_pnp): the two-point solver, RANSAC among many wrong
-matches, a noisy IMU, and the plausibility checks it shares with the 6-DoF solver."""
+matches, a noisy IMU, the level seed of the 6-DoF solver without one, and the plausibility checks it shares with the 6-DoF solver."""
 
 from __future__ import annotations
+
+import sys
 
 import numpy as np
 import pytest
 
 from martian_cli.frames import MARTIAN_CAMERA, gravity_in_camera, rotation_from_ypr
 from mbl.geometry import solve_pnp
-from mbl.gravity_pnp import level_rotation, solve_pnp_gravity, two_point_poses
+from mbl.gravity_pnp import level_rotation, solve_pnp_gravity, solve_pnp_level_seed, two_point_poses
+from mbl.localize import LocalizeConfig
 
 
 def _scene(n_right: int, n_wrong: int, noise_px: float = 0.7, seed: int = 0, pitch=3.0, roll=-2.0):
@@ -78,3 +81,33 @@ def test_gravity_in_camera_is_what_the_solver_assumes(pitch, roll):
     res = solve_pnp_gravity(X, uv, cam, g, 0.05, min_inliers=12)
     assert res.ok and np.linalg.norm(res.center_world - C) < 1e-3
     np.testing.assert_allclose(res.R_world_from_cam, R, atol=1e-5)
+
+
+@pytest.mark.parametrize("pitch,roll", [(0.0, 0.0), (12.0, -8.0)])
+def test_level_seed_finds_the_pose_that_six_dof_ransac_misses(pitch, roll):
+    """No IMU, 92% wrong matches: cv2's 5-point samples are almost never clean, the level camera's pairs
+    are, and a tilt of 14 deg is recovered by the free refinement."""
+    cam, R, C, X, uv, _ = _scene(60, 700, pitch=pitch, roll=roll, seed=3)
+    plain = solve_pnp(X, uv, cam, reproj_px=1.5, min_inliers=12)
+    assert not plain.ok or np.linalg.norm(plain.center_world - C) > 0.3
+    res = solve_pnp_level_seed(X, uv, cam, seed_px=12.0, reproj_px=1.5, min_inliers=12)
+    assert res.ok, res.reason
+    assert np.linalg.norm(res.center_world - C) < 0.5
+    cos = (np.trace(res.R_world_from_cam.T @ R) - 1) / 2
+    assert np.degrees(np.arccos(np.clip(cos, -1, 1))) < 0.5
+    assert res.inliers[:60].mean() > 0.75 and res.inliers[60:].mean() < 0.02
+
+
+def test_level_seed_gives_no_pose_from_wrong_matches_alone():
+    cam, R, C, X, uv, _ = _scene(40, 400, seed=4)
+    res = solve_pnp_level_seed(X[40:], uv[40:], cam, seed_px=12.0, min_inliers=12)
+    assert not res.ok and "inliers" in res.reason
+
+
+def test_free_pose_takes_the_seeded_pose_unless_it_is_turned_off():
+    pose = sys.modules["mbl.localize.pose"]
+    cam, R, C, X, uv, _ = _scene(60, 700, pitch=5.0, roll=3.0, seed=5)
+    seeded = pose.free_pose(X, uv, cam, LocalizeConfig(min_inliers=12))
+    assert seeded.ok and np.linalg.norm(seeded.center_world - C) < 0.5
+    plain = pose.free_pose(X, uv, cam, LocalizeConfig(min_inliers=12, level_seed_px=0.0))
+    assert not plain.ok or np.linalg.norm(plain.center_world - C) > 0.3

@@ -258,7 +258,7 @@ def test_a_failed_upright_matcher_without_a_heading_suggests_the_yaw_prior(scene
     from mbl.geometry import PnPResult
 
     pose_mod = sys.modules["mbl.localize.pose"]  # `mbl.localize` the attribute is the function
-    monkeypatch.setattr(pose_mod, "solve_pnp", lambda pts, uv, *a, **k: PnPResult(False, "RANSAC-PnP found only 3 inliers"))
+    monkeypatch.setattr(pose_mod, "free_pose", lambda *a, **k: PnPResult(False, "RANSAC-PnP found only 3 inliers"))
     args = ["localize", str(scene.query), "--map", str(scene.map), "--dtm", str(scene.dtm), "--matcher", matcher,
             "--out", str(tmp_path / "pose.json")] + ([] if yaw_prior is None else ["--yaw-prior", yaw_prior])
     res = runner.invoke(app, args)

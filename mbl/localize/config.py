@@ -48,6 +48,10 @@ class LocalizeConfig:
     ransac_iterations: int = 1000
     ransac_reproj_px: float = 1.5  # in query pixels
     ransac_confidence: float = 0.999
+    # without a tilt prior, PnP also seeds a pose from a level camera's two-point RANSAC at this looser
+    # threshold (query px), then refines it free in six degrees of freedom (mbl.gravity_pnp); cv2's
+    # five-point RANSAC finds nothing at the 2-5% inlier ratios of a moved sun. 0: cv2's RANSAC alone
+    level_seed_px: float = 12.0
     tilt_prior_sigma_deg: float = 0.5  # the attitude's accuracy (1 sigma) when a tilt prior is given (IMU)
     # the DTM's vertical error (1 sigma, m) at the footprint's scale, carried into the position covariance;
     # 0: the covariance is PnP's alone, as the acceptance was calibrated (benchmark DTMs: 0.25 m noise)
@@ -112,6 +116,7 @@ RANGES = {
     "max_invalid_elevation": (0.0, 1.0), "max_shadow": (0.0, 1.0), "shadow_intensity": (0, 254),
     "top_k_per_window": (1, None), "conf_threshold": (0.0, 1.0), "conf_step": (1e-3, 1.0), "min_matches": (1, None),
     "ransac_iterations": (1, None), "ransac_reproj_px": (1e-3, None), "ransac_confidence": (0.5, 0.999999),
+    "level_seed_px": (0.0, None),
     "tilt_prior_sigma_deg": (1e-3, 45.0), "min_inliers": (4, None), "batch_size": (1, None),
     "min_query_px": (8, None), "query_max_shadow": (0.0, 1.0), "query_min_std": (0.0, 255.0),
     "relight_margin_m": (0.0, None), "dtm_sigma_m": (0.0, 1000.0),

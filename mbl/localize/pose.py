@@ -12,7 +12,7 @@ from martian_cli.frames import Grid, PinholeCamera
 
 from ..acceptance import attitude_check, judge, pose_evidence, position_covariance, position_sigma, threshold
 from ..geometry import Elevation, PnPResult, solve_pnp
-from ..gravity_pnp import solve_pnp_gravity
+from ..gravity_pnp import solve_pnp_gravity, solve_pnp_level_seed
 from .config import LocalizeConfig
 from .windows import WindowMatches
 
@@ -58,17 +58,31 @@ def solve_pose(found: list[WindowMatches], cam: PinholeCamera, cfg: LocalizeConf
     owner_all = np.concatenate([np.full(len(f.matches), i) for i, f in enumerate(found)])
     free = None
     if gravity_cam is None:
-        pnp = solve_pnp(pts, uv, cam, cfg.ransac_iterations, cfg.ransac_reproj_px, cfg.ransac_confidence,
-                        cfg.min_inliers)
+        pnp = free_pose(pts, uv, cam, cfg)
     else:
         pnp = solve_pnp_gravity(pts, uv, cam, gravity_cam, cfg.tilt_prior_sigma_deg, cfg.ransac_iterations,
                                 cfg.ransac_reproj_px, cfg.min_inliers)
         # the prior is checked against the image: a wrong one (axes swapped, a sign flipped) still gives
         # a pose, from the few matches it can explain (acceptance.attitude_check)
-        free = solve_pnp(pts, uv, cam, cfg.ransac_iterations, cfg.ransac_reproj_px, cfg.ransac_confidence,
-                         cfg.min_inliers)
+        free = free_pose(pts, uv, cam, cfg)
     inliers = pnp.inliers if pnp.inliers is not None else np.zeros(len(uv), bool)
     return PoseSolution(found, keep, owner_all, threshold, pts, uv, pnp, inliers, gravity_cam, free)
+
+
+def free_pose(pts: np.ndarray, uv: np.ndarray, cam: PinholeCamera, cfg: LocalizeConfig) -> PnPResult:
+    """Six-DoF PnP with no attitude prior: cv2's RANSAC and, unless `cfg.level_seed_px` is 0, the
+    level-seeded one (`gravity_pnp.solve_pnp_level_seed`); of the two, a plausible pose before an
+    implausible one, then the one with more inliers."""
+    pnp = solve_pnp(pts, uv, cam, cfg.ransac_iterations, cfg.ransac_reproj_px, cfg.ransac_confidence, cfg.min_inliers)
+    if cfg.level_seed_px <= 0:
+        return pnp
+    seeded = solve_pnp_level_seed(pts, uv, cam, cfg.level_seed_px, cfg.ransac_iterations, cfg.ransac_reproj_px,
+                                  cfg.min_inliers)
+    return max((pnp, seeded), key=lambda p: (p.ok, p.R_world_from_cam is not None, _count(p.inliers)))
+
+
+def _count(inliers: np.ndarray | None) -> int:
+    return 0 if inliers is None else int(np.count_nonzero(inliers))
 
 
 def pose_fields(sol: PoseSolution, counts: dict, cam: PinholeCamera, cfg: LocalizeConfig, grid: Grid,
@@ -91,7 +105,7 @@ def pose_fields(sol: PoseSolution, counts: dict, cam: PinholeCamera, cfg: Locali
                                   cam, None if sol.gravity_cam is None else cfg.tilt_prior_sigma_deg, cfg.dtm_sigma_m)
         fields["evidence"] = pose_evidence(pnp, sol.pts, sol.uv, owner, cam, cfg.ransac_reproj_px,
                                            ground_z(grid, elevation, pnp.center_world), sol.gravity_cam,
-                                           position_sigma(cov))
+                                           position_sigma(cov), cfg.level_seed_px)
         if sol.gravity_cam is not None:
             fields["evidence"].update(attitude_check(sol.free_pnp, sol.gravity_cam))
         fields["position_covariance_m2"] = None if cov is None else [[float(f"{v:.6g}") for v in r] for r in cov]
