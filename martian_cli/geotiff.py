@@ -170,7 +170,7 @@ def _grid_of(page, path) -> Grid:
                         "ModelTransformation); add it with gdal_translate -a_ullr/-a_srs")
     if sx <= 0 or sy <= 0 or abs(sx - sy) > 1e-6 * sx:
         raise UserError(f"{path}: pixels must be square and north-up (scale {sx} x {sy}); resample it first")
-    crs = _crs_of(tags)
+    crs = _crs_of(tags, path)
     if _raster_is_point(tags):
         x0, y0 = x0 - 0.5 * sx, y0 + 0.5 * sy
     return Grid(float(x0), float(y0), float(sx), int(page.imagewidth), int(page.imagelength), crs)
@@ -198,8 +198,40 @@ def _raster_is_point(tags) -> bool:
     return _geokey_values(tags).get(GT_RASTER_TYPE) == 2
 
 
-def _crs_of(tags) -> MarsCRS:
+# ProjCoordTransGeoKey values (GeoTIFF 1.1) a user is likely to bring, for the error that names them
+COORD_TRANS_NAMES = {1: "transverse Mercator", 7: "Mercator", 8: "Lambert conformal conic",
+                     10: "Lambert azimuthal equal-area", 11: "Albers equal-area", 14: "stereographic",
+                     15: "polar stereographic", 16: "oblique stereographic", 19: "orthographic",
+                     20: "Miller cylindrical", 21: "orthographic", 22: "polyconic", 24: "sinusoidal",
+                     26: "transverse cylindrical equal-area"}
+TO_EQUIRECTANGULAR = ("reproject it to Mars equirectangular metres first, e.g. gdalwarp -t_srs "
+                      "'+proj=eqc +lat_ts=LAT +lon_0=LON +R=3396190 +units=m' IN.tif OUT.tif (LAT, LON: the site's)")
+
+
+def _crs_of(tags, path="") -> MarsCRS:
+    """The Mars equirectangular CRS the GeoKeys describe; any other projection, geographic degrees, an
+    Earth EPSG system, units other than metres or a shifted origin is refused (read as equirectangular,
+    it would give every pose a wrong latitude and longitude)."""
     keys = _geokey_values(tags)
+    model = keys.get(GT_MODEL_TYPE)
+    if model not in (None, 1):
+        kind = {2: "geographic (latitude/longitude in degrees)", 3: "geocentric"}.get(model, f"model type {model}")
+        raise UserError(f"{path}: {kind}, not projected metres; {TO_EQUIRECTANGULAR}")
+    pcs = keys.get(PROJ_CS_TYPE)
+    if pcs not in (None, USER_DEFINED):
+        raise UserError(f"{path}: in the coded projection EPSG:{pcs} (an Earth system), not Mars "
+                        f"equirectangular; {TO_EQUIRECTANGULAR}")
+    trans = keys.get(PROJ_COORD_TRANS)
+    if trans not in (None, CT_EQUIRECTANGULAR):
+        name = COORD_TRANS_NAMES.get(trans, f"projection code {trans}")
+        raise UserError(f"{path}: {name} projection; mars-mbl reads equirectangular only: {TO_EQUIRECTANGULAR}")
+    if keys.get(PROJ_LINEAR_UNITS) not in (None, LINEAR_METER):
+        raise UserError(f"{path}: projected units code {keys[PROJ_LINEAR_UNITS]}, not metres; {TO_EQUIRECTANGULAR}")
+    shifted = {k: float(keys[k]) for k in (PROJ_FALSE_EASTING, PROJ_FALSE_NORTHING, PROJ_CENTER_LAT)
+               if k in keys and not isinstance(keys[k], str) and float(keys[k]) != 0.0}
+    if shifted:
+        raise UserError(f"{path}: equirectangular with a false easting/northing or a latitude of origin "
+                        f"(GeoKeys {sorted(shifted)}), which mars-mbl does not model; {TO_EQUIRECTANGULAR}")
     radius = float(keys.get(GEOG_SEMI_MAJOR, MARS_RADIUS_M))
     lat_ts = float(keys.get(PROJ_STD_PARALLEL1, 0.0))
     lon0 = float(keys.get(PROJ_CENTER_LONG, keys.get(3084, 0.0)))  # 3084: ProjFalseOriginLong

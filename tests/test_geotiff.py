@@ -150,3 +150,36 @@ def test_sample_max_reads_a_small_raster_whole_and_a_large_one_in_windows(tmp_pa
     data[5, 7] = 0
     path = write_geotiff(tmp_path / "m2.tif", data, Grid(0.0, 300.0, 1.0, 400, 300, MarsCRS()))
     assert geotiff_mod.sample_max(path) == 0.0  # (200, 150) lies between the windows: a sample, not a read
+
+
+def _gdal_written(path, crs: str, x0=-1234.5, y0=1091234.25, res=0.5):
+    from rasterio.transform import from_origin
+
+    profile = dict(driver="GTiff", width=40, height=30, count=1, dtype="float32", crs=crs,
+                   transform=from_origin(x0, y0, res, res))
+    with rasterio.open(path, "w", **profile) as ds:
+        ds.write(np.zeros((1, 30, 40), np.float32))
+    return path
+
+
+@pytest.mark.parametrize("crs, named", [
+    ("+proj=stere +lat_0=90 +lat_ts=90 +lon_0=0 +R=3396190 +units=m", "polar stereographic"),
+    ("+proj=sinu +lon_0=77.45 +R=3396190 +units=m", "sinusoidal"),
+    ("EPSG:32633", "EPSG:32633"),
+    ("+proj=longlat +R=3396190 +no_defs", "geographic"),
+])
+def test_a_raster_in_another_projection_is_refused_not_read_as_equirectangular(tmp_path, crs, named):
+    """Read as equirectangular, a polar-stereographic HiRISE product would give every pose a wrong
+    latitude and longitude marked ok."""
+    path = _gdal_written(tmp_path / "other.tif", crs, *((0.0, 10.0, 0.01) if "longlat" in crs else ()))
+    with pytest.raises(UserError, match=named) as err:
+        read_grid(path)
+    assert "gdalwarp" in str(err.value) and "+proj=eqc" in str(err.value)
+
+
+def test_a_gdal_written_equirectangular_raster_is_read_with_its_parameters(tmp_path):
+    path = _gdal_written(tmp_path / "eqc.tif", "+proj=eqc +lat_ts=18.4 +lon_0=77.45 +R=3396190 +units=m")
+    assert read_grid(path).crs == CRS
+    shifted = _gdal_written(tmp_path / "fe.tif", "+proj=eqc +lat_ts=18.4 +lon_0=77.45 +x_0=5000 +R=3396190 +units=m")
+    with pytest.raises(UserError, match="false easting"):
+        read_grid(shifted)
