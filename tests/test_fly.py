@@ -285,6 +285,27 @@ def test_an_out_folder_holding_another_flight_is_refused_untouched(site, flight,
     assert [p.name for p in other.iterdir()] == ["notes.txt"]
 
 
+def test_a_site_or_map_changed_in_place_is_another_flight(site, tmp_path):
+    """Found by probing: a map rendered again at the same path resumed every fix of the old one."""
+    from martian_cli.geotiff import read_geotiff, write_geotiff
+    from martian_cli.site import load_site
+
+    folder = shutil.copytree(site.folder, tmp_path / "site")
+    map_path = write_geotiff(tmp_path / "maps" / "map.tif", np.zeros((8, 8), np.uint8), read_grid(site.path("dtm")).window(0, 0, 8, 8))
+    before = flight_module._identity(load_site(folder), map_path, [], CONFIG)
+    out = tmp_path / "out"
+    flight_module._claim(out, before)
+    flight_module._claim(out, flight_module._identity(load_site(folder), map_path, [], CONFIG))  # same: resumes
+    write_geotiff(map_path, np.full((8, 8), 9, np.uint8), read_grid(map_path))
+    with pytest.raises(UserError, match="differs: files"):
+        flight_module._claim(out, flight_module._identity(load_site(folder), map_path, [], CONFIG))
+    site_only = flight_module._identity(load_site(folder), None, [], CONFIG)
+    dtm = read_geotiff(load_site(folder).path("dtm"))
+    write_geotiff(load_site(folder).path("dtm"), dtm.data + 1.0, dtm.grid)  # synthesised again in place
+    changed = flight_module._identity(load_site(folder), None, [], CONFIG)
+    assert changed["site"] == site_only["site"] and changed["files"] != site_only["files"]
+
+
 def test_help_gives_every_option_its_unit():
     text = " ".join(runner.invoke(app, ["fly", "--help"]).output.replace("│", " ").split())  # unwrapped
     for unit in ("metres", "fraction", "degrees", "LMST", "pixels", "standard deviations", "metres per second"):

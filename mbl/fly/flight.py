@@ -27,12 +27,13 @@ from martian_cli.errors import UserError
 from martian_cli.fileio import check_writable, file_is_whole, read_json, write_json
 from martian_cli.frames import MARTIAN_CAMERA, Grid, PinholeCamera
 from martian_cli.geotiff import read_grid
-from martian_cli.layout import MapFiles, map_files, query_files
+from martian_cli.layout import SITE_FILES, SITE_JSON, MapFiles, map_files, query_files
 from martian_cli.progress import progress_bar
 from martian_cli.render import MapRequest, SiteRenderer, check_elevation, make_sun
 from martian_cli.render_files import write_map, write_observation
 from martian_cli.site import Site, load_site, sample_bilinear
 from martian_cli.sun import Sun, sun_for
+from mbl.cache import content_stamp
 from mbl.gravity_pnp import imu_tilt_reading
 from mbl.localize import LocalizeConfig, localize, resolve_map_sun
 from mbl.matchers import MATCHERS, MOVED_SUN_MATCHER
@@ -215,8 +216,14 @@ def _identity(s: Site, map_path: Path | None, wps: list[Waypoint], cfg: FlyConfi
     """What makes a flight this flight: a rerun with the same identity resumes. The whole-map comparison
     changes no estimate, so a rerun may ask for more or fewer of them."""
     config = {k: v for k, v in asdict(cfg).items() if k != "whole_map_fixes"}
+    # files by content, not path: a map rendered again or a site synthesised again in place is another flight
+    files = [s.folder / SITE_JSON] + [s.path(layer) for layer in SITE_FILES if s.has(layer)]
+    if map_path is not None:
+        given = MapFiles(map_path)
+        files += [p for p in (given.image, given.depth, given.sidecar) if p.is_file()]
     d = {"kind": "mars-mbl fly", "site": str(s.folder.resolve()),
          "map": str(map_path.resolve()) if map_path is not None else f"rendered: map/maps/{MAP_NAME}.tif",
+         "files": {str(p.resolve()): content_stamp(p)["digest"] for p in files if p.is_file()},
          "waypoints": [w.to_dict() for w in wps], "config": config}
     return json.loads(json.dumps(d))  # as it reads back
 
