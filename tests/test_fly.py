@@ -239,7 +239,31 @@ def _bad(site, tmp):
         "fix interval < 0": (["--fix-every", "-10"], "must be positive"),
         "drift < 0": (["--vio-drift", "-0.01"], "0 or more"),
         "map without georeferencing": (["--map", str(tmp / "plain.tif")], "no georeferencing"),
+        "map of another site": (["--map", str(_site_map(site, tmp, {"site": "synth-seed99-256m"}))],
+                                "rendered from site 'synth-seed99-256m'"),
     }, common
+
+
+def _site_map(site, tmp, sidecar: dict | None):
+    """A map on the site's grid (blank), with `sidecar` as its .json (None: no .json)."""
+    from martian_cli.geotiff import write_geotiff
+
+    g = read_grid(site.path("dtm"))
+    path = write_geotiff(tmp / "maps" / "map.tif", np.full(g.shape, 100, np.uint8), g)
+    if sidecar is not None:
+        write_json(path.with_suffix(".json"), sidecar)
+    return path
+
+
+def test_map_sun_gives_a_given_maps_sun_when_its_metadata_has_none(site, tmp_path):
+    """Found by probing: the error said to give --map-sun, which fly then ignored with --map."""
+    common = ["--site", str(site.folder), "--size", "160x120", "--sun", "40,135", "--map", str(_site_map(site, tmp_path, None))]
+    assert_one_line_error(runner.invoke(app, ["fly", *common, "--out", str(tmp_path / "a")]), "--map-sun EL,AZ")
+    g = read_grid(site.path("dtm"))
+    write_json(tmp_path / "outside.json", {"waypoints": [[g.center[0], g.center[1], 25.0], [g.center[0] + 5000.0, g.center[1], 25.0]]})
+    # past the map's sun, to the next check
+    args = [*common, "--map-sun", "30,90", "--plan", str(tmp_path / "outside.json"), "--out", str(tmp_path / "b")]
+    assert_one_line_error(runner.invoke(app, ["fly", *args]), "outside the map")
 
 
 def test_suns_in_the_martian_convention_reach_the_flight_as_compass(site, tmp_path, monkeypatch):
@@ -259,7 +283,8 @@ def test_suns_in_the_martian_convention_reach_the_flight_as_compass(site, tmp_pa
 
 
 @pytest.mark.parametrize("case", ["plan outside", "altitude low", "altitude high", "fix interval 0",
-                                  "fix interval < 0", "drift < 0", "map without georeferencing"])
+                                  "fix interval < 0", "drift < 0", "map without georeferencing",
+                                  "map of another site"])
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(site, tmp_path, case):
     cases, common = _bad(site, tmp_path)
     args, text = cases[case]

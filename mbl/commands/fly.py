@@ -42,8 +42,9 @@ def register(app: typer.Typer) -> None:
                                           "the horizon, azimuth clockwise from north) instead of --date/--lmst."),
         map_lmst: str = typer.Option("15:00", "--map-lmst", help="Without --map: the rendered map is imaged at this "
                                      "LMST (HH:MM) on --date."),
-        map_sun: Optional[str] = typer.Option(None, "--map-sun", help="Without --map: the rendered map's sun EL,AZ in "
-                                              "degrees (elevation, azimuth clockwise from north) instead of --map-lmst."),
+        map_sun: Optional[str] = typer.Option(None, "--map-sun", help="The map's sun EL,AZ in degrees (elevation, "
+                                              "azimuth clockwise from north): without --map the rendered map's, instead "
+                                              "of --map-lmst; with --map the given map's, over its metadata (for --relight)."),
         az_convention: str = typer.Option("compass", "--az-convention",
                                           help=az_convention_help("the AZ of --sun and --map-sun is")),
         fix_every: float = typer.Option(100.0, "--fix-every", help="Distance flown between map-based fixes, metres."),

@@ -27,7 +27,7 @@ from martian_cli.errors import UserError
 from martian_cli.fileio import check_writable, file_is_whole, read_json, write_json
 from martian_cli.frames import MARTIAN_CAMERA, Grid, PinholeCamera
 from martian_cli.geotiff import read_grid
-from martian_cli.layout import SITE_FILES, SITE_JSON, MapFiles, map_files, query_files
+from martian_cli.layout import SITE_FILES, SITE_JSON, MapFiles, map_files, query_files, sidecar_of
 from martian_cli.progress import progress_bar
 from martian_cli.render import MapRequest, SiteRenderer, check_elevation, make_sun
 from martian_cli.render_files import write_map, write_observation
@@ -65,7 +65,7 @@ class FlyConfig:
     lmst: str = "09:00"  # ... and its local mean solar time at take-off: the sun moves with the flight
     sun: tuple[float, float] | None = None  # or a fixed flight sun (elevation, compass azimuth), degrees
     map_lmst: str = "15:00"  # the map fly renders when none is given: imaged this LMST on the same date,
-    map_sun: tuple[float, float] | None = None  # or under this sun
+    map_sun: tuple[float, float] | None = None  # or under this sun; with a given map, that map's sun
     matcher: str = MOVED_SUN_MATCHER  # the map's sun is another time of day's: localize's advice then
     relight: bool = True  # localize's advice when the flight's sun is known (it always is here)
     prior_sigmas: float = 3.0  # half-side of the search box in standard deviations of the prediction
@@ -118,7 +118,7 @@ def fly(out: str | os.PathLike, site: str | os.PathLike | None = None, map_path:
     map_path = Path(map_path) if given_map else map_files(out / "map", MAP_NAME).image
     grid = _map_grid(s, renderer, map_path if given_map else None)
     if cfg.relight and given_map:
-        resolve_map_sun(map_path)  # fails now, not at the first fix, when the map records no sun
+        resolve_map_sun(map_path, cfg.map_sun)  # fails now, not at the first fix, when the map records no sun
     streams = [np.random.default_rng(q) for q in np.random.SeedSequence(cfg.seed).spawn(3)]
     wps = read_plan(plan) if plan is not None else None
     wps = _check_plan(wps, s, renderer, grid, cfg, streams[0])
@@ -147,6 +147,15 @@ def _map_grid(s: Site, renderer: SiteRenderer, map_path: Path | None) -> Grid:
     site_crs = read_grid(s.path("dtm")).crs
     if not grid.crs.same_as(site_crs):
         raise UserError(f"--map {map_path}: its CRS {grid.crs.to_dict()} is not the site's {site_crs.to_dict()}")
+    side = sidecar_of(map_path)
+    try:
+        meta = read_json(side) if side.is_file() else {}
+    except ValueError as exc:
+        raise UserError(f"{side}: not valid JSON ({exc}); fix or remove it") from None
+    rendered_from = meta.get("site") if isinstance(meta, dict) else None
+    if rendered_from and rendered_from != s.name:  # same CRS, other ground: every fix would fail
+        raise UserError(f"--map {map_path} was rendered from site {rendered_from!r} (its .json), not --site "
+                        f"{s.name!r}; give that site or a map of this one")
     return grid
 
 
@@ -354,6 +363,7 @@ def _localize_cached(path: Path, query: Path, map_path: Path, grid: Grid, cfg: F
     depth = MapFiles(map_path).depth
     return localize(query, map_path, dtm=None if depth.exists() else s.path("dtm"), matcher=cfg.matcher,
                     config=_localize_config(cfg, altitude_m), out=path, relight=cfg.relight,
+                    map_sun=cfg.map_sun if cfg.relight else None,  # a given map's, or the one fly rendered under
                     query_sun=(sun.elevation_deg, sun.azimuth_deg) if cfg.relight else None, **prior)
 
 
