@@ -29,9 +29,17 @@ def image_bits(image: np.ndarray) -> int:
     return min(8 * img.dtype.itemsize, max(8, int(np.ceil(np.log2(float(img.max()) + 1.0)))))
 
 
-def to_uint8(image: np.ndarray, bits: int | None = None) -> np.ndarray:
+def float_white(data_max: float) -> float:
+    """The value that is white in a float image whose largest value is `data_max`: 1.0 for a [0, 1]
+    image, else 255.0. Decided once per image (a map: `geotiff.sample_max`), never per window, since a
+    relit window of a [0, 1] map can pass 1."""
+    return 1.0 if data_max <= 1.0 else 255.0
+
+
+def to_uint8(image: np.ndarray, bits: int | None = None, white: float | None = None) -> np.ndarray:
     """Grayscale uint8. Integers are scaled from `bits` (default: their dtype's full range; uint16 by
-    1/257); floats are read as [0, 1] when their max is <= 1, else [0, 255]; colour is averaged."""
+    1/257); floats from `white` (`float_white` of the whole image; default: this array's own, [0, 1] when
+    its max is <= 1, else [0, 255]); colour is averaged."""
     img = np.asarray(image)
     if img.ndim == 3:  # a channel axis: the mean of the colour channels (Mars images are near-grey)
         img = img[..., 0] if img.shape[2] == 1 else img[..., :3].mean(axis=2).astype(img.dtype)
@@ -41,8 +49,9 @@ def to_uint8(image: np.ndarray, bits: int | None = None) -> np.ndarray:
             return img
         return np.clip(np.round(img.astype(np.float64) * (255.0 / (2**bits - 1))), 0, 255).astype(np.uint8)
     f = np.nan_to_num(img.astype(np.float32), nan=0.0)
-    if f.size and f.max() <= 1.0:
-        f = f * 255.0
+    if white is None:
+        white = float_white(float(f.max())) if f.size else 255.0
+    f = f * np.float32(255.0 / white)
     return np.clip(np.round(f), 0, 255).astype(np.uint8)
 
 

@@ -74,6 +74,8 @@ def relight(map_img: np.ndarray, dtm_on_map_grid: np.ndarray, res_m: float, map_
     valid = np.isfinite(img) if img.dtype.kind == "f" else np.ones(img.shape, bool)
     if not valid.any():
         raise UserError("the map has no valid pixels")
+    if not valid.all():  # no-data filled from its neighbours (as DTM holes are), so it enters no fit or filter
+        img = fill_nearest(img.astype(np.float32))
     cfg = config
     is_int = img.dtype.kind in "ui"
     eps = np.float32(0.5 if is_int else max(float(np.nanmax(img)), 1e-12) * 1e-3)
@@ -142,7 +144,7 @@ def relight(map_img: np.ndarray, dtm_on_map_grid: np.ndarray, res_m: float, map_
     relit = np.where(valid, np.maximum(relit, 0.0), np.nan)
     confidence[~valid] = 0.0
     if cfg.keep_exposure:
-        scale = float(np.nansum(img, dtype=np.float64)) / max(float(np.nansum(relit, dtype=np.float64)), 1e-12)
+        scale = float(np.sum(img[valid], dtype=np.float64)) / max(float(np.sum(relit[valid], dtype=np.float64)), 1e-12)
         relit *= np.float32(scale)
     if is_int:
         return np.clip(np.round(np.nan_to_num(relit)), 0, np.iinfo(img.dtype).max).astype(img.dtype), confidence

@@ -29,6 +29,24 @@ def test_to_uint8_scale_is_fixed_by_dtype_or_declared_bits():
     assert to_uint8(rgb).tolist() == [[30, 30], [30, 30]]
 
 
+def test_a_float_maps_white_is_fixed_for_the_whole_map_relit_windows_included(tmp_path):
+    """Found by probing: a [0, 1] float map relit past 1 was read per window as [0, 255], i.e. black."""
+    from martian_cli.frames import Grid, MarsCRS
+    from mbl.search import PixelBox
+
+    assert to_uint8(np.array([[0.5, 1.3]], np.float32), white=1.0).tolist() == [[128, 255]]
+    assert to_uint8(np.array([[0.5, 1.3]], np.float32)).tolist() == [[0, 1]]  # this array alone: [0, 255]
+    data = np.linspace(0.0, 1.0, 64 * 64, dtype=np.float32).reshape(64, 64)
+    path = write_geotiff(tmp_path / "m.tif", data, Grid(0.0, 64.0, 1.0, 64, 64, MarsCRS()))
+    relit = np.clip(data * 1.5, 0, None)  # brighter than the map's own white
+    window = Window(0, 32, 32, 32)
+    plain = map_reader(path)(window)
+    lit = map_reader(path, relit, PixelBox(0, 0, 64, 64))(window)
+    np.testing.assert_array_equal(plain, to_uint8(data[32:, :32], white=1.0))
+    np.testing.assert_array_equal(lit, to_uint8(relit[32:, :32], white=1.0))
+    assert lit.mean() > plain.mean() > 100
+
+
 def test_bit_depth_of_a_whole_image_and_of_a_map():
     assert image_bits(np.array([[0, 1023]], np.uint16)) == 10  # a 10-bit camera in a 16-bit file
     assert image_bits(np.array([[0, 40000]], np.uint16)) == 16

@@ -221,6 +221,19 @@ def test_float_maps_keep_nan_and_exposure(case):
     assert np.nanmean(out) == pytest.approx(np.nanmean(img), rel=1e-3)
 
 
+def test_no_data_in_a_float_map_leaves_the_rest_relit_as_without_it(case):
+    """Found by probing: a NaN patch of 1.5% entered the fits as black and spoiled the whole map (NCC 0.24)."""
+    img = case["map"].astype(np.float32)
+    whole, _ = relight(img, case["dtm"], 0.25, MAP_SUN, TARGET_SUN)
+    holed = img.copy()
+    holed[10:30, 10:60] = np.nan
+    out, _ = relight(holed, case["dtm"], 0.25, MAP_SUN, TARGET_SUN)
+    away = np.zeros(img.shape, bool)
+    away[80:, :] = True  # clear of the patch and the relight's reach
+    assert ncc(out, whole, away) > 0.999  # 0.985 before the fix on this small site
+    assert np.isnan(out[10:30, 10:60]).all()
+
+
 @pytest.mark.parametrize("change, message", [
     ({"map_sun": (0.0, 10.0)}, "above the horizon"),
     ({"target_sun": (95.0, 10.0)}, "above the horizon"),

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geoloftr.preprocess import declared_bits, to_uint8, window_depth
+from geoloftr.preprocess import declared_bits, float_white, to_uint8, window_depth
 from martian_cli.frames import Grid, PinholeCamera
 from martian_cli.geotiff import read_dtype, read_geotiff, sample_max
 from martian_cli.progress import progress_bar
@@ -80,12 +80,15 @@ def relit_area(map_path: Path, grid: Grid, box: PixelBox, elevation: Elevation, 
 
 def map_reader(map_path: Path, relit: np.ndarray | None = None, box: PixelBox | None = None):
     """window -> its map pixels as uint8 (one intensity scale for the whole map: its declared bit depth,
-    else the one its values fill), read from the GeoTIFF, or cut from `relit` (the map's pixels in `box`)."""
-    bits = declared_bits(map_sidecar(map_path), read_dtype(map_path), lambda: sample_max(map_path))
+    else the one its values fill; a float map's white from its largest value), read from the GeoTIFF, or
+    cut from `relit` (the map's pixels in `box`)."""
+    dtype = read_dtype(map_path)
+    bits = declared_bits(map_sidecar(map_path), dtype, lambda: sample_max(map_path))
+    white = float_white(sample_max(map_path)) if np.dtype(dtype).kind == "f" else None
     if relit is None:
-        return lambda w: to_uint8(read_geotiff(map_path, w.box.origin_size()).data, bits)
+        return lambda w: to_uint8(read_geotiff(map_path, w.box.origin_size()).data, bits, white)
     return lambda w: to_uint8(relit[w.row0 - box.r0:w.row0 - box.r0 + w.height, w.col0 - box.c0:w.col0 - box.c0 + w.width],
-                              bits)
+                              bits, white)
 
 
 def window_counts(total: int) -> dict:
