@@ -158,7 +158,9 @@ def _grid_of(page, path) -> Grid:
     tags = page.tags
     if TAG_TRANSFORM in tags:
         m = np.asarray(tags[TAG_TRANSFORM].value, dtype=np.float64).reshape(4, 4)
-        if abs(m[0, 1]) > 1e-9 * abs(m[0, 0]) or abs(m[1, 0]) > 1e-9 * abs(m[0, 0]):
+        # a rotation term of float noise (1e-9 of a pixel, left by a reprojection) is still north-up:
+        # 1e-6 of a pixel moves the far corner of a 100 000 px map by a tenth of a pixel
+        if abs(m[0, 1]) > 1e-6 * abs(m[0, 0]) or abs(m[1, 0]) > 1e-6 * abs(m[0, 0]):
             raise UserError(f"{path}: rotated ModelTransformation is not supported; warp it north-up first")
         sx, sy, x0, y0 = m[0, 0], -m[1, 1], m[0, 3], m[1, 3]
     elif TAG_PIXEL_SCALE in tags and TAG_TIEPOINT in tags:
@@ -262,7 +264,13 @@ def read_geotiff(path: str | os.PathLike, window: tuple[int, int, int, int] | No
             raise UserError(f"{path}: window {window} lies outside the {grid.width}x{grid.height} raster")
         try:
             data = _read_window(tif, page, c0, r0, w, h)
+        except ImportError as exc:  # a compression no installed codec decodes: the file may well be fine
+            raise UserError(f"{path}: its {page.compression.name} compression cannot be decoded here ({exc}); "
+                            "gdal_translate -co COMPRESS=DEFLATE IN.tif OUT.tif rewrites it") from None
         except (zlib.error, ValueError, OSError, EOFError, RuntimeError, tifffile.TiffFileError) as exc:
+            if "imagecodecs" in str(exc):  # tifffile's "requires the 'imagecodecs' package": a codec, not damage
+                raise UserError(f"{path}: its {page.compression.name} compression cannot be decoded here; "
+                                "gdal_translate -co COMPRESS=DEFLATE IN.tif OUT.tif rewrites it") from None
             # a truncated file (short read, mmap past the end) or a damaged compressed tile
             raise UserError(f"{path}: corrupt or truncated GeoTIFF ({type(exc).__name__}: {exc}); re-create or "
                             "re-download the file") from None
@@ -349,7 +357,7 @@ def _read_window(tif, page, c0, r0, w, h) -> np.ndarray:
     for (ti, tj), k in zip(wanted, index, strict=True):
         fh.seek(page.dataoffsets[k])
         raw = fh.read(page.databytecounts[k])
-        seg, _, _ = page.decode(raw, k)
+        seg, _, _ = page.decode(raw, k, jpegtables=page.jpegtables)  # JPEG tiles share one table (GDAL)
         seg = seg.reshape(seg.shape[-3], seg.shape[-2], -1) if seg.ndim >= 3 else seg[..., None]
         if out is None:
             out = np.zeros((h, w, seg.shape[-1]), dtype=seg.dtype)

@@ -91,6 +91,9 @@ def test_model_transformation_only_file_reads(tmp_path):
     tifffile.imwrite(path, np.ones((4, 4), np.uint8), extratags=[(TAG_TRANSFORM, "d", 16, rotated, True)])
     with pytest.raises(UserError, match="rotated"):
         read_grid(path)
+    noise = [res, 1e-9, 0, x0, -1e-9, -res, 0, y0, 0, 0, 0, 0, 0, 0, 0, 1]  # float noise of a reprojection
+    tifffile.imwrite(path, np.ones((4, 4), np.uint8), extratags=[(TAG_TRANSFORM, "d", 16, noise, True)])
+    assert read_grid(path).res == res
 
 
 # ------------------------------------------------------------------- corrupt files (issue 14)
@@ -183,3 +186,22 @@ def test_a_gdal_written_equirectangular_raster_is_read_with_its_parameters(tmp_p
     shifted = _gdal_written(tmp_path / "fe.tif", "+proj=eqc +lat_ts=18.4 +lon_0=77.45 +x_0=5000 +R=3396190 +units=m")
     with pytest.raises(UserError, match="false easting"):
         read_grid(shifted)
+
+
+@pytest.mark.parametrize("compress, exact", [("lzw", True), ("zstd", True), ("jpeg", False)])
+def test_gdal_compressions_are_read(tmp_path, compress, exact):
+    """Found by probing: LZW and JPEG (GDAL's and QGIS's usual choices) were called corrupt, ZSTD crashed."""
+    from rasterio.transform import from_origin
+
+    data = (np.add.outer(np.arange(64), np.arange(64)) % 256).astype(np.uint8)
+    profile = dict(driver="GTiff", width=64, height=64, count=1, dtype="uint8", compress=compress, tiled=True,
+                   blockxsize=32, blockysize=32, transform=from_origin(0.0, 64.0, 1.0, 1.0),
+                   crs="+proj=eqc +lat_ts=0 +lon_0=0 +R=3396190 +units=m")
+    with rasterio.open(tmp_path / "c.tif", "w", **profile) as ds:
+        ds.write(data[None])
+    got = read_geotiff(tmp_path / "c.tif").data
+    if exact:
+        np.testing.assert_array_equal(got, data)
+    else:
+        assert np.abs(got.astype(int) - data).mean() < 8
+    np.testing.assert_array_equal(read_geotiff(tmp_path / "c.tif", (32, 16, 20, 30)).data, got[16:46, 32:52])
