@@ -1,5 +1,5 @@
-"""A map's acquisition sun from its metadata: the render JSON beside it, a synthetic site's `site.json`
-(baked shading), or a PDS3 label (HiRISE)."""
+"""A map's metadata: its acquisition sun (from the render JSON beside it, a synthetic site's `site.json`
+for baked shading, or a PDS3 label for HiRISE) and the site it shows."""
 
 from __future__ import annotations
 
@@ -48,6 +48,25 @@ def map_sun_from_metadata(path: str | os.PathLike) -> tuple[float, float] | None
     for label in labels:
         if label.exists():
             return _label_sun(label)
+    return None
+
+
+def map_site(path: str | os.PathLike) -> str | None:
+    """The name of the site a map shows, where its metadata says: the render JSON's "site", or for a
+    site folder's `ortho.tif` that site's name; None where nothing says (a map from elsewhere)."""
+    path = Path(path)
+    side = sidecar_of(path)
+    sources = [(side, "site")] if side.exists() and side != path else []
+    if path.name == SITE_FILES["ortho"][0]:
+        sources.append((path.parent / SITE_JSON, "name"))
+    for source, key in sources:
+        if source.exists():
+            try:
+                meta = read_json(source)
+            except ValueError as exc:
+                raise UserError(f"{source}: not valid JSON ({exc}); fix or remove it") from None
+            if isinstance(meta, dict) and meta.get(key):
+                return str(meta[key])
     return None
 
 

@@ -33,7 +33,7 @@ from .fileio import (
 )
 from .geotiff import covering_window, read_dtm_cover, read_geotiff, read_grid, write_geotiff
 from .layout import sidecar_of
-from .map_sun import required_map_sun
+from .map_sun import map_site, required_map_sun
 from .sfs import SfsConfig, TileResult, solve_tile
 from .site import resample_to
 from .sun import check_sun
@@ -132,10 +132,10 @@ def _check_inputs(map_paths: list[Path], dtm_path: Path, map_suns):
             a, b, c, d = grid.bounds
             if xmax <= a or xmin >= c or ymax <= b or ymin >= d:
                 raise UserError(f"{p} does not overlap {map_paths[0]}: the maps are of different sites")
-            raise UserError(f"{p} is not on the grid of {map_paths[0]} ({g.width}x{g.height} px at {g.res} m vs "
-                            f"{grid.width}x{grid.height} at {grid.res} m); resample it onto that grid first")
-    sites = {p: read_json(sidecar_of(p)).get("site") for p in map_paths if sidecar_of(p).exists()}
-    named = {s for s in sites.values() if s}
+            raise UserError(f"{p} is not on the grid of {map_paths[0]} ({g.width}x{g.height} px at {g.res} m from "
+                            f"({g.x0:.3f}, {g.y0:.3f}) vs {grid.width}x{grid.height} at {grid.res} m from "
+                            f"({grid.x0:.3f}, {grid.y0:.3f})); resample it onto that grid first")
+    named = {s for s in map(map_site, map_paths) if s}
     if len(named) > 1:
         raise UserError(f"the maps are of different sites ({', '.join(sorted(named))}, from their .json); give maps "
                         "of one site")

@@ -238,6 +238,11 @@ def test_bad_input_is_one_line_exit_2_nothing_written(site, tmp_path):
     assert "different sites" in _bad(tmp_path, m, "--dtm", dtm, "--map", elsewhere)
     named = write_map(tmp_path, "named", img, grid, (30.0, 0.0), site_name="another-site")
     assert "different sites" in _bad(tmp_path, m, "--dtm", dtm, "--map", named)
+    # a site folder's ortho shows that site (its site.json), found by probing: it was mixed in unchecked
+    assert "different sites" in _bad(tmp_path, named, "--dtm", dtm, "--map", site["folder"] / "ortho.tif")
+    shifted = write_map(tmp_path, "shifted", img, Grid(grid.x0 + 4.0, grid.y0, RES, grid.width, grid.height, grid.crs),
+                        (30.0, 0.0))
+    assert f"from ({grid.x0 + 4.0:.3f}" in _bad(tmp_path, m, "--dtm", dtm, "--map", shifted)  # the grids' origins
     assert "once per map" in _bad(tmp_path, m, "--dtm", dtm, "--map", write_map(tmp_path, "m2", img, grid, (30.0, 0.0)),
                                   "--map-sun", "30,270")
 

@@ -27,7 +27,8 @@ from martian_cli.errors import UserError
 from martian_cli.fileio import check_writable, file_is_whole, read_json, write_json
 from martian_cli.frames import MARTIAN_CAMERA, Grid, PinholeCamera
 from martian_cli.geotiff import read_grid
-from martian_cli.layout import SITE_FILES, SITE_JSON, MapFiles, map_files, query_files, sidecar_of
+from martian_cli.layout import SITE_FILES, SITE_JSON, MapFiles, map_files, query_files
+from martian_cli.map_sun import map_site
 from martian_cli.progress import progress_bar
 from martian_cli.render import MapRequest, SiteRenderer, check_elevation, make_sun
 from martian_cli.render_files import write_map, write_observation
@@ -147,14 +148,9 @@ def _map_grid(s: Site, renderer: SiteRenderer, map_path: Path | None) -> Grid:
     site_crs = read_grid(s.path("dtm")).crs
     if not grid.crs.same_as(site_crs):
         raise UserError(f"--map {map_path}: its CRS {grid.crs.to_dict()} is not the site's {site_crs.to_dict()}")
-    side = sidecar_of(map_path)
-    try:
-        meta = read_json(side) if side.is_file() else {}
-    except ValueError as exc:
-        raise UserError(f"{side}: not valid JSON ({exc}); fix or remove it") from None
-    rendered_from = meta.get("site") if isinstance(meta, dict) else None
-    if rendered_from and rendered_from != s.name:  # same CRS, other ground: every fix would fail
-        raise UserError(f"--map {map_path} was rendered from site {rendered_from!r} (its .json), not --site "
+    shows = map_site(map_path)
+    if shows and shows != s.name:  # same CRS, other ground: every fix would fail
+        raise UserError(f"--map {map_path} was rendered from site {shows!r} (its .json), not --site "
                         f"{s.name!r}; give that site or a map of this one")
     return grid
 
