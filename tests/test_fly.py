@@ -322,7 +322,7 @@ def test_a_site_or_map_changed_in_place_is_another_flight(site, tmp_path):
     flight_module._claim(out, before)
     flight_module._claim(out, flight_module._identity(load_site(folder), map_path, [], CONFIG))  # same: resumes
     write_geotiff(map_path, np.full((8, 8), 9, np.uint8), read_grid(map_path))
-    with pytest.raises(UserError, match="differs: files"):
+    with pytest.raises(UserError, match="differs: files, map.tif changed"):
         flight_module._claim(out, flight_module._identity(load_site(folder), map_path, [], CONFIG))
     site_only = flight_module._identity(load_site(folder), None, [], CONFIG)
     dtm = read_geotiff(load_site(folder).path("dtm"))

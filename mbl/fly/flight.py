@@ -246,6 +246,9 @@ def _claim(out: Path, identity: dict) -> None:
             if "config" in diff and isinstance(held, dict):
                 mine, theirs = identity["config"], held.get("config") or {}
                 diff += [f"config.{k}" for k in sorted(set(mine) | set(theirs)) if mine.get(k) != theirs.get(k)]
+            if "files" in diff and isinstance(held, dict):  # which file changed since (or is new)
+                mine, theirs = identity["files"], held.get("files") or {}
+                diff += [f"{Path(k).name} changed" for k in sorted(set(mine) | set(theirs)) if mine.get(k) != theirs.get(k)]
             raise UserError(f"--out {out} holds another flight (its {FLIGHT_JSON} differs: {', '.join(diff)}); give "
                             "another --out, or delete the folder to fly again")
         return
