@@ -228,6 +228,7 @@ def test_relit_variant_resumes(relit):
     (["--experiment", "sun-el", "--weights", "geoloftr+relight=x.pt"], "without +relight"),
     (["--experiment", "sun-el", "--matchers", "sift", "--queries", "0"], "at least 1 query"),
     (["--experiment", "sun-el", "--weights", "geoloftr"], "MATCHER=CHECKPOINT"),
+    (["--experiment", "sun-el", "--weights", "geoloftr=a.pt", "--weights", "geoloftr=b.pt"], "given twice"),
     (["--experiment", "sun-el", "--conditions", "el3"], "no condition 'el3'"),
     (["--experiment", "sun-el", "--protocol", "huge"], "unknown protocol"),
     (["--experiment", "sun-el", "--site-seed", "7"], "seeds below 100 are for training"),

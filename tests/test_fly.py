@@ -165,6 +165,15 @@ def test_the_gate_rejects_an_injected_wrong_fix(site, flight, tmp_path, monkeypa
 # ------------------------------------------------------------------------------------- models
 
 
+def test_a_route_short_of_its_length_by_round_off_keeps_its_last_fix():
+    """Found by probing: a generated 150 m route summed to 149.99999999999 m and lost its fix at 150 m."""
+    from mbl.fly.plan import Waypoint, sample_trajectory
+
+    wps = [Waypoint(0.0, 0.0, 50.0), Waypoint(150.0 - 3e-14, 0.0, 50.0)]
+    traj, fix = sample_trajectory(wps, 5.0, 50.0, 5.0, 0.5, np.random.default_rng(0), lambda x, y: np.zeros_like(x))
+    np.testing.assert_allclose(traj.distance_m[fix], [50.0, 100.0, 150.0])
+
+
 def test_vio_drifts_its_fraction_of_a_straight_flight():
     d = np.arange(0.0, 1001.0, 5.0)
     xy = np.stack([d * 0.6, d * 0.8], 1)

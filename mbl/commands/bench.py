@@ -24,6 +24,8 @@ def _pairs(items: list[str], option: str = "--weights", form: str = "MATCHER=CHE
         name, sep, path = item.partition("=")
         if not sep or not name or not path:
             raise UserError(f"{option} {item!r}: expected {form}, e.g. {example}")
+        if name.strip() in pairs:  # the second would silently replace the first
+            raise UserError(f"{option} {name.strip()!r} is given twice; give each a label of its own")
         pairs[name.strip()] = path.strip()
     return pairs
 

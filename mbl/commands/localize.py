@@ -97,6 +97,12 @@ def register(app: typer.Typer) -> None:
 
         if tilt_sigma is not None and tilt_prior is None:
             raise UserError("--tilt-sigma is the accuracy of --tilt-prior: give the attitude too (--tilt-prior PITCH,ROLL)")
+        if prior is None and (search_size is not None or prior_sigma is not None):
+            raise UserError(f"{'--search-size' if search_size is not None else '--prior-sigma'} sizes the search area "
+                            "around --prior: give --prior X,Y too (without a prior the whole map is searched)")
+        if search_size is not None and prior_sigma is not None:
+            raise UserError("give the search area either as --search-size or as --prior-sigma (its 3-sigma box), "
+                            "not both")
         cfg = LocalizeConfig() if config is None else load_config(config)
         if dtm_sigma is not None and not (math.isfinite(dtm_sigma) and dtm_sigma >= 0):
             raise UserError(f"--dtm-sigma {dtm_sigma}: the DTM's vertical error must be a number of metres >= 0")

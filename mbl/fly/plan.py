@@ -127,7 +127,8 @@ def sample_trajectory(wps: list[Waypoint], step_m: float, fix_every_m: float, sp
     seg = np.hypot(*np.diff(xy, axis=0).T)
     cum = np.concatenate([[0.0], np.cumsum(seg)])
     total = float(cum[-1])
-    fixes = np.arange(1, int(total // fix_every_m + 1e-9) + 1) * fix_every_m
+    # a relative tolerance: a generated 150 m route sums to 149.99999999999 m and keeps its fix at 150
+    fixes = np.arange(1, int(math.floor(total / fix_every_m * (1 + 1e-9))) + 1) * fix_every_m
     d = np.unique(np.round(np.concatenate([np.arange(0.0, total, step_m), fixes, [total]]), 6))
     k = np.clip(np.searchsorted(cum, d, side="right") - 1, 0, len(seg) - 1)
     u = ((d - cum[k]) / seg[k])[:, None]

@@ -167,7 +167,7 @@ def resolve_query_sun(query_sun, query_path: str | os.PathLike | None, grid: Gri
         if isinstance(sun, dict) and "elevation_deg" in sun and "azimuth_deg" in sun:
             return (check_sun((sun["elevation_deg"], sun["azimuth_deg"]), f"{side} sun"),
                     {"source": f"query render json {side}"})
-    where = f" ({side.name} has no sun block)" if side is not None else ""
+    where = "" if side is None else f" ({side.name} has no sun block)" if side.is_file() else f" (there is no {side.name})"
     raise UserError(f"relighting needs the flight's sun: give --query-sun EL,AZ, --utc, or --date with --lmst{where}")
 
 
