@@ -99,6 +99,10 @@ class FlyConfig:
             raise UserError(f"--imu-tilt-sigma {self.imu_tilt_sigma_deg}: a positive number of degrees")
         if self.whole_map_fixes < 0:
             raise UserError(f"whole-map fixes {self.whole_map_fixes}: 0 or more")
+        smallest = LocalizeConfig().min_query_px  # what every fix's localize would refuse, refused before flying
+        if min(self.camera.width, self.camera.height) < smallest:
+            raise UserError(f"--size {self.camera.width}x{self.camera.height}: localize needs at least {smallest} px "
+                            "on each side of a query")
         self.vio.check()
         self.render.check()
         for sun in (self.sun, self.map_sun):
