@@ -53,11 +53,11 @@ def shipped_weights() -> list[Path]:
     return sorted(p for root in roots if root.is_dir() for p in root.glob("*.pt"))
 
 
-# SIFT stays the default (issue 12, docs/results.md, session 7): the shipped Geo-LoFTR (relit, tuned)
-# localizes 7 of 8 sun-az queries within 1 m at the map's own sun but 1 of 24 once the sun has moved 90 deg
-# or more under the paper's PnP; given the IMU's attitude (--tilt-prior) it reaches 17 of 24, and
-# DISK+LightGlue relit 18 of 24 (8 of 8 at dawn against its 4), so DISK+LightGlue with --relight is the
-# moved-sun advice, at several times SIFT's cost. Switch this to "geoloftr" when weights that win ship.
+# SIFT stays the default (issue 12, docs/results.md, session 11): at the map's own sun every matcher
+# localizes (Geo-LoFTR relit 8 of 8 within 1 m) and SIFT is the cheapest. Once the sun has moved 90-270 deg
+# (site 100, 40 queries), the shipped Geo-LoFTR relit gets 13 within 1 m without the IMU and 26 with it
+# (--tilt-prior), DISK+LightGlue relit 21 and 27: DISK+LightGlue with --relight stays the moved-sun advice,
+# at several times SIFT's cost. Switch this to "geoloftr" when weights that win ship.
 DEFAULT_MATCHER = "sift"
 
 
