@@ -162,6 +162,29 @@ def test_the_gate_rejects_an_injected_wrong_fix(site, flight, tmp_path, monkeypa
     assert float(fix2["fused_error_m"]) < 0.1 * 60.0 + 1.0  # VIO's drift since fix 1, not the 30 m
 
 
+@pytest.mark.slow
+def test_a_pose_localize_refused_counts_as_a_wrong_fix_rejected(site, flight, tmp_path, monkeypatch):
+    """Found by probing: a refused candidate carried no error, so refusing a wrong pose was not counted."""
+    out, plan, _ = flight
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
+    (copy / "fixes" / "fix_002.json").unlink()
+    real = flight_module.localize
+
+    def refused(query, *args, **kwargs):
+        r = real(query, *args, **kwargs)
+        if str(query).endswith("fix_002.png") and r["status"] == "ok":
+            c = r.pop("center_world")
+            r.update(status="failed", reason="low confidence (injected)", candidate_center_world=[c[0] + 30.0, *c[1:]])
+        return r
+
+    monkeypatch.setattr(flight_module, "localize", refused)
+    s = fly(copy, site=site.folder, plan=plan, config=CONFIG, progress=False)
+    fix2 = next(r for r in _csv(copy / "trajectory.csv") if r["fix"] == "fix_002")
+    assert fix2["fix_status"] == "rejected" and float(fix2["fix_error_m"]) > 25.0
+    assert s["wrong_fixes_rejected"] >= 1 and s["wrong_fixes_accepted"] == 0
+
+
 # ------------------------------------------------------------------------------------- models
 
 

@@ -339,6 +339,8 @@ def _fix(out: Path, renderer: SiteRenderer, map_path: Path, grid: Grid, traj: Tr
     fix.update(inliers=int(r.get("num_inliers", 0)), localize_s=float(r["runtime_s"]["total"]),
                search_area_m2=float((c1 - c0) * (r1 - r0) * grid.res ** 2), evidence=r.get("evidence"))
     if r["status"] != "ok":
+        if r.get("candidate_center_world") is not None:  # a pose localize refused: was refusing it right?
+            fix.update(fix_error_m=float(np.hypot(*(np.asarray(r["candidate_center_world"][:2]) - traj.xy[k]))))
         return {**fix, "status": "rejected", "reason": f"localize: {r['reason']}"}
     z = np.asarray(r["center_world"][:2], float)
     fix.update(fix_xy=z.tolist(), fix_error_m=float(np.hypot(*(z - traj.xy[k]))))
