@@ -164,8 +164,8 @@ def solve_pnp_level_seed(pts_world: np.ndarray, uv: np.ndarray, camera: PinholeC
     level camera, at the looser threshold `seed_px`, finds the matches that agree with one pose (a tilt
     of 15 deg moves a 640 px query's points by a few pixels once heading and position absorb it); the
     pose is then refined in all six degrees of freedom, with no attitude term, as the threshold halves
-    down to `reproj_px`. cv2's RANSAC draws four or more matches at a time, which at the 2-5% inlier ratios of a
-    learned matcher under a moved sun almost never come out clean (docs/results.md, session 11)."""
+    down to `reproj_px`. cv2's RANSAC draws four or more matches at a time, which at the 2-5% inlier
+    ratios of a learned matcher under a moved sun almost never come out clean (docs/results.md, session 11)."""
     pts_world, uv, short = pnp_inputs(pts_world, uv, min_inliers)
     if short:
         return short

@@ -50,7 +50,8 @@ class LocalizeConfig:
     ransac_confidence: float = 0.999
     # without a tilt prior, PnP also seeds a pose from a level camera's two-point RANSAC at this looser
     # threshold (query px), then refines it free in six degrees of freedom (mbl.gravity_pnp); cv2's
-    # RANSAC (samples of four or more) finds nothing at the 2-5% inlier ratios of a moved sun. 0: cv2's RANSAC alone
+    # RANSAC (samples of four or more) finds nothing at the 2-5% inlier ratios of a moved sun.
+    # 0: cv2's RANSAC alone
     level_seed_px: float = 12.0
     tilt_prior_sigma_deg: float = 0.5  # the attitude's accuracy (1 sigma) when a tilt prior is given (IMU)
     # the DTM's vertical error (1 sigma, m) at the footprint's scale, carried into the position covariance;
