@@ -136,25 +136,34 @@ def test_an_imu_attitude_reaches_each_fixs_pnp(site, flight, tmp_path):
     assert s["fixes_accepted"] >= 3 and s["wrong_fixes_accepted"] == 0 and s["fused_final_error_m"] < BOUND_M
 
 
-@pytest.mark.slow
-def test_the_gate_rejects_an_injected_wrong_fix(site, flight, tmp_path, monkeypatch):
-    """Fix 2 comes back 30 m off (as a match on a repetitive patch would): localize says ok, the gate
-    says no, and the fused track does not follow it."""
-    out, plan, s = flight
+def _refly_fix_2(site, flight, tmp_path, monkeypatch, change):
+    """The flight resumed from fix 2, whose localize result `change` edits when it is ok; returns the
+    summary and fix 2's trajectory row."""
+    out, plan, _ = flight
     copy = tmp_path / "out"
     shutil.copytree(out, copy)
     (copy / "fixes" / "fix_002.json").unlink()
     real = flight_module.localize
 
-    def shifted(query, *args, **kwargs):
+    def edited(query, *args, **kwargs):
         r = real(query, *args, **kwargs)
         if str(query).endswith("fix_002.png") and r["status"] == "ok":
-            r["center_world"][0] += 30.0
+            change(r)
         return r
 
-    monkeypatch.setattr(flight_module, "localize", shifted)
-    bad = fly(copy, site=site.folder, plan=plan, config=CONFIG, progress=False)
-    fix2 = next(r for r in _csv(copy / "trajectory.csv") if r["fix"] == "fix_002")
+    monkeypatch.setattr(flight_module, "localize", edited)
+    summary = fly(copy, site=site.folder, plan=plan, config=CONFIG, progress=False)
+    return summary, next(r for r in _csv(copy / "trajectory.csv") if r["fix"] == "fix_002")
+
+
+@pytest.mark.slow
+def test_the_gate_rejects_an_injected_wrong_fix(site, flight, tmp_path, monkeypatch):
+    """Fix 2 comes back 30 m off (as a match on a repetitive patch would): localize says ok, the gate
+    says no, and the fused track does not follow it."""
+    def shift_30_m(r):
+        r["center_world"][0] += 30.0
+
+    bad, fix2 = _refly_fix_2(site, flight, tmp_path, monkeypatch, shift_30_m)
     assert fix2["fix_status"] == "rejected" and fix2["fix_reason"].startswith("gate")
     assert float(fix2["fix_error_m"]) > 25.0 and float(fix2["mahalanobis_d2"]) > CONFIG.filter.gate_chi2
     assert bad["wrong_fixes_accepted"] == 0 and bad["wrong_fixes_rejected"] >= 1
@@ -165,22 +174,11 @@ def test_the_gate_rejects_an_injected_wrong_fix(site, flight, tmp_path, monkeypa
 @pytest.mark.slow
 def test_a_pose_localize_refused_counts_as_a_wrong_fix_rejected(site, flight, tmp_path, monkeypatch):
     """Found by probing: a refused candidate carried no error, so refusing a wrong pose was not counted."""
-    out, plan, _ = flight
-    copy = tmp_path / "out"
-    shutil.copytree(out, copy)
-    (copy / "fixes" / "fix_002.json").unlink()
-    real = flight_module.localize
+    def refuse_30_m_off(r):
+        c = r.pop("center_world")
+        r.update(status="failed", reason="low confidence (injected)", candidate_center_world=[c[0] + 30.0, *c[1:]])
 
-    def refused(query, *args, **kwargs):
-        r = real(query, *args, **kwargs)
-        if str(query).endswith("fix_002.png") and r["status"] == "ok":
-            c = r.pop("center_world")
-            r.update(status="failed", reason="low confidence (injected)", candidate_center_world=[c[0] + 30.0, *c[1:]])
-        return r
-
-    monkeypatch.setattr(flight_module, "localize", refused)
-    s = fly(copy, site=site.folder, plan=plan, config=CONFIG, progress=False)
-    fix2 = next(r for r in _csv(copy / "trajectory.csv") if r["fix"] == "fix_002")
+    s, fix2 = _refly_fix_2(site, flight, tmp_path, monkeypatch, refuse_30_m_off)
     assert fix2["fix_status"] == "rejected" and float(fix2["fix_error_m"]) > 25.0
     assert s["wrong_fixes_rejected"] >= 1 and s["wrong_fixes_accepted"] == 0
 
