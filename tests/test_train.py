@@ -444,6 +444,16 @@ def test_resume_on_a_folder_without_a_run_is_refused(tmp_path):
     assert len(res.output.strip().splitlines()) == 1 and list((tmp_path / "empty").iterdir()) == []
 
 
+def test_resume_with_another_step_count_is_refused_not_ignored(triplets, tmp_path):
+    """Found by probing: `--resume --steps 8` on a 6-step run said "finished at step 6" and dropped --steps."""
+    run = tmp_path / "run"
+    run.mkdir()
+    save_checkpoint(run / "last.pt", build_model("loftr", get_config("tiny")), "tiny",
+                    extra={"train": {"config": {"steps": 6}}})
+    res = _cli(["--triplets", str(triplets), "--out", str(run), "--resume", "--steps", "8"])
+    assert res.exit_code == 2 and "was set to 6 steps" in res.output and len(res.output.strip().splitlines()) == 1
+
+
 @pytest.mark.parametrize("checkpointed", [True, False])
 def test_ctrl_c_says_how_to_continue(tmp_path, monkeypatch, checkpointed):
     import geoloftr.train as train_mod

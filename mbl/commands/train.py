@@ -21,7 +21,7 @@ def register(app: typer.Typer) -> None:
         model: str = typer.Option("geoloftr", "--model", help="geoloftr or loftr."),
         config: str = typer.Option("compact", "--config", help="Model config (geoloftr.config): aliked (pretrained ALIKED image branch, frozen; what ships), aliked-tuned (the same, its ALIKED blocks trained too), compact (CPU ResNet), full (the paper's), tiny (tests)."),
         init: Path = typer.Option(None, "--init", help="Start from a checkpoint: public LoFTR (.ckpt), public Geo-LoFTR, or ours."),
-        steps: int = typer.Option(2000, "--steps", help="Optimizer steps in total."),
+        steps: int = typer.Option(None, "--steps", help="Optimizer steps in total (default 2000; with --resume, the run's own)."),
         batch: int = typer.Option(4, "--batch", help="Triplets per step (per process under torchrun)."),
         lr: float = typer.Option(2e-4, "--lr", help="Peak learning rate (per step, unitless)."),
         geo_lr_scale: float = typer.Option(1.0, "--geo-lr-scale", help="Multiply --lr by this for Geo-LoFTR's depth branch and mergers (e.g. 10 when they start from scratch beside an --init LoFTR)."),
@@ -51,6 +51,14 @@ def register(app: typer.Typer) -> None:
         if resume and not last.exists():
             raise UserError(f"--resume: {out_dir} holds no run to resume (no last.pt); drop --resume to start a "
                             "new run there")
+        if resume and steps is not None:  # a resumed run keeps its saved settings: say so, not drop the option
+            from geoloftr.checkpoints import read_checkpoint
+
+            saved = (read_checkpoint(last).get("extra", {}).get("train") or {}).get("config", {}).get("steps")
+            if saved is not None and saved != steps:
+                raise UserError(f"--steps {steps}: the run in {out_dir} was set to {saved} steps and resumes with its "
+                                f"saved settings; drop --steps, or start a new --out with --init {last}")
+        steps = 2000 if steps is None else steps
         cfg = TrainConfig(
             triplets=str(triplets), out=str(out_dir), model=model, config=config,
             init=None if init is None else str(init), steps=steps, batch=batch, lr=lr, geo_lr_scale=geo_lr_scale,
