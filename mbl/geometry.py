@@ -193,9 +193,7 @@ def solve_pnp(pts_world: np.ndarray, uv: np.ndarray, camera: PinholeCamera, iter
     pts_world, uv, short = pnp_inputs(pts_world, uv, min_inliers)
     if short:
         return short
-    # map coordinates can be ~1e6 m from the CRS origin: solve in a local frame for conditioning
-    origin = pts_world.mean(axis=0)
-    obj = pts_world - origin
+    origin, obj = local_frame(pts_world)
     K = camera.K
     try:
         found, rvec, tvec, idx = cv2.solvePnPRansac(obj, uv, K, None, iterationsCount=iterations,
@@ -226,6 +224,13 @@ def pnp_inputs(pts_world, uv, min_inliers: int) -> tuple[np.ndarray, np.ndarray,
     need = max(6, min_inliers)
     short = PnPResult(False, f"too few matches for PnP ({len(uv)} < {need})") if len(uv) < need else None
     return pts_world, uv, short
+
+
+def local_frame(pts_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(origin, points less it): map coordinates can be ~1e6 m from the CRS origin, so PnP is solved in a
+    local frame for conditioning."""
+    origin = pts_world.mean(axis=0)
+    return origin, pts_world - origin
 
 
 def pnp_result(R_world_from_cam: np.ndarray, center: np.ndarray, pts_world: np.ndarray, inl: np.ndarray,

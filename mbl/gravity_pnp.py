@@ -20,7 +20,7 @@ from scipy.optimize import least_squares
 
 from martian_cli.frames import PinholeCamera
 
-from .geometry import PnPResult, pnp_inputs, pnp_result
+from .geometry import PnPResult, local_frame, pnp_inputs, pnp_result
 
 DOWN = np.array([0.0, 0.0, -1.0])
 NADIR_GRAVITY = np.array([0.0, 0.0, 1.0])  # gravity in the frame of a camera looking straight down (its +z)
@@ -142,8 +142,7 @@ def solve_pnp_gravity(pts_world: np.ndarray, uv: np.ndarray, camera: PinholeCame
     pts_world, uv, short = pnp_inputs(pts_world, uv, min_inliers)
     if short:
         return short
-    origin = pts_world.mean(axis=0)  # map coordinates are ~1e6 m from the CRS origin: a local frame
-    X = pts_world - origin
+    origin, X = local_frame(pts_world)
     K = camera.K
     g = np.asarray(gravity_cam, dtype=np.float64) / np.linalg.norm(gravity_cam)
     best_n, R_best, C_best = best_gravity_pose(X, uv, K, g, iterations, reproj_px, seed)
@@ -169,8 +168,7 @@ def solve_pnp_level_seed(pts_world: np.ndarray, uv: np.ndarray, camera: PinholeC
     pts_world, uv, short = pnp_inputs(pts_world, uv, min_inliers)
     if short:
         return short
-    origin = pts_world.mean(axis=0)
-    X = pts_world - origin
+    origin, X = local_frame(pts_world)
     K = camera.K
     n, R_wc, C = best_gravity_pose(X, uv, K, NADIR_GRAVITY, iterations, seed_px, seed)
     if R_wc is None or n < min_inliers:
