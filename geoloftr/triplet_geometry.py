@@ -37,6 +37,8 @@ def parse_sun_offsets(text: str | None) -> tuple[tuple[float, float], tuple[floa
         raise UserError(f"--sun-offsets {text!r}: expected ELMIN:ELMAX,AZMIN:AZMAX in degrees, e.g. -10:60,0:90") from None
     if el_r[0] > el_r[1] or az_r[0] > az_r[1]:
         raise UserError(f"--sun-offsets {text!r}: each range must be MIN:MAX with MIN <= MAX")
+    if not 0.0 <= az_r[0] <= az_r[1] <= 180.0:  # |dAZ|: 0 (the same side) to 180 (the opposite one)
+        raise UserError(f"--sun-offsets {text!r}: the AZ bounds are of the absolute azimuth offset, within 0..180")
     return el_r, az_r
 
 

@@ -269,6 +269,7 @@ def _bad(site, tmp):
         "fix interval < 0": (["--fix-every", "-10"], "must be positive"),
         "drift < 0": (["--vio-drift", "-0.01"], "0 or more"),
         "query too small": (["--size", "64x48"], "at least 64 px on each side"),
+        "length inf": (["--length", "inf"], "finite positive"),
         "map without georeferencing": (["--map", str(tmp / "plain.tif")], "no georeferencing"),
         "map of another site": (["--map", str(_site_map(site, tmp, {"site": "synth-seed99-256m"}))],
                                 "rendered from site 'synth-seed99-256m'"),
@@ -314,7 +315,8 @@ def test_suns_in_the_martian_convention_reach_the_flight_as_compass(site, tmp_pa
 
 
 @pytest.mark.parametrize("case", ["plan outside", "altitude low", "altitude high", "fix interval 0",
-                                  "fix interval < 0", "drift < 0", "query too small", "map without georeferencing",
+                                  "fix interval < 0", "drift < 0", "query too small", "length inf",
+                                  "map without georeferencing",
                                   "map of another site"])
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(site, tmp_path, case):
     cases, common = _bad(site, tmp_path)

@@ -263,6 +263,8 @@ def test_sun_offset_filter_and_wrap(renders, tmp_path):
     res = run_cli("--renders", renders, "--out", out, *BASE, "--sun-offsets", "10:30,45:180")
     assert res.exit_code == 0, res.output
     assert {e["map"] for e in TripletDataset(out, "all").entries} == {"m_el60_az90"}
+    res = run_cli("--renders", renders, "--out", tmp_path / "u", *BASE, "--sun-offsets", "0:10,200:300")
+    assert res.exit_code == 2 and "within 0..180" in res.output  # found by probing: "widen it" before
 
 
 def test_overlap_of_polygons():

@@ -34,7 +34,7 @@ def register(app: typer.Typer) -> None:
         decay: str = typer.Option("cosine", "--decay", help="After warm-up: cosine (to 0) or step (x0.5 at 8,12,16,20,24/30 of the run)."),
         val_every: int = typer.Option(250, "--val-every", help="Steps between validations."),
         ckpt_every: int = typer.Option(250, "--ckpt-every", help="Steps between checkpoints."),
-        val_fraction: float = typer.Option(None, "--val-fraction", help="Hold out this fraction of queries (0-1) (default: the split make-triplets wrote)."),
+        val_fraction: float = typer.Option(None, "--val-fraction", help="Hold out this fraction of queries, in (0, 1) (default: the split make-triplets wrote)."),
         val_max: int = typer.Option(200, "--val-max", help="Validate on at most this many held-out triplets."),
         augment: bool = typer.Option(True, "--augment/--no-augment", help="Photometric augmentation (brightness, contrast, gamma, noise)."),
         seed: int = typer.Option(0, "--seed", help="Seed of weights, data order and augmentation."),

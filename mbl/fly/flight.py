@@ -87,7 +87,7 @@ class FlyConfig:
         for name, v in (("--length", self.length_m), ("--speed", self.speed_m_s), ("step", self.step_m),
                         ("--prior-sigma", self.prior_sigmas)):
             if not (math.isfinite(v) and v > 0):
-                raise UserError(f"{name} {v}: must be positive")
+                raise UserError(f"{name} {v}: must be a finite positive number")
         if not (math.isfinite(self.fix_every_m) and self.fix_every_m > 0):
             raise UserError(f"--fix-every {self.fix_every_m} m: the fix interval must be positive metres")
         if self.matcher not in MATCHERS:
