@@ -75,6 +75,9 @@ def search_area(grid: Grid, prior_xy: tuple[float, float] | None = None, search_
     of `prior_sigma_m` (sx, sy) when given.
     """
     if prior_xy is None:
+        if prior_sigma_m is not None:  # it would be ignored: the whole map is searched without a prior
+            raise UserError("--prior-sigma sizes the search area around --prior: give --prior X,Y too (without a "
+                            "prior the whole map is searched)")
         return PixelBox(0, 0, grid.width, grid.height)
     x, y = (float(v) for v in prior_xy)
     xmin, ymin, xmax, ymax = grid.bounds

@@ -68,6 +68,7 @@ def _bad_inputs(scene, tmp):
         "tilt sigma alone": ([q, "--map", m, "--dtm", d, "--tilt-sigma", "0.2"], "give the attitude too"),
         # found by probing: one of the two used to be ignored without a word
         "search size alone": ([q, "--map", m, "--dtm", d, "--search-size", "50"], "give --prior X,Y too"),
+        "prior sigma alone": ([q, "--map", m, "--dtm", d, "--prior-sigma", "5,5"], "--prior-sigma sizes the search area"),
         "search size and sigma": ([q, "--map", m, "--dtm", d, "--prior", "0,0", "--prior-sigma", "1,1",
                                    "--search-size", "50"], "not both"),
         "relight, no sun": ([str(tmp / "alone.png"), "--map", m, "--dtm", d, "--relight", "--map-sun", "30,90",
@@ -78,7 +79,7 @@ def _bad_inputs(scene, tmp):
 BAD = ["missing query", "unreadable query", "missing map", "no georeferencing", "no camera", "no intrinsics",
        "camera size", "dtm crs", "dtm coverage", "small query", "prior outside", "prior syntax", "no elevation",
        "unknown matcher", "tilt prior nan", "tilt prior up", "tilt prior count", "tilt sigma",
-       "tilt sigma alone", "search size alone", "search size and sigma", "relight, no sun"]
+       "tilt sigma alone", "search size alone", "prior sigma alone", "search size and sigma", "relight, no sun"]
 
 
 @pytest.mark.parametrize("case", BAD)

@@ -97,9 +97,9 @@ def register(app: typer.Typer) -> None:
 
         if tilt_sigma is not None and tilt_prior is None:
             raise UserError("--tilt-sigma is the accuracy of --tilt-prior: give the attitude too (--tilt-prior PITCH,ROLL)")
-        if prior is None and (search_size is not None or prior_sigma is not None):
-            raise UserError(f"{'--search-size' if search_size is not None else '--prior-sigma'} sizes the search area "
-                            "around --prior: give --prior X,Y too (without a prior the whole map is searched)")
+        if prior is None and search_size is not None:  # (--prior-sigma alone: mbl.search.search_area refuses it)
+            raise UserError("--search-size sizes the search area around --prior: give --prior X,Y too (without a "
+                            "prior the whole map is searched)")
         if search_size is not None and prior_sigma is not None:
             raise UserError("give the search area either as --search-size or as --prior-sigma (its 3-sigma box), "
                             "not both")
