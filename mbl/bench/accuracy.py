@@ -133,8 +133,11 @@ def make_row(exp_name: str, cond: Condition, i: int, query_meta: dict, map_name:
         row.update(pose_error_m=float(np.linalg.norm(d)), pose_error_xy_m=float(np.hypot(d[0], d[1])),
                    pose_error_z_m=float(d[2]),
                    pose_rotation_error_deg=rotation_error_deg(R, query_meta["R_world_from_cam"]))
+    look = result.get("second_look")
+    if look is not None:  # what the second look changed: the first pass's error beside the final one
+        row.update(second_look_used=look["used"], second_look_inliers=look["num_inliers"],
+                   first_pose_error_m=float(np.linalg.norm(np.asarray(look["first_center_world"], float) - truth_c)))
     return judged(row)
-    return row
 
 
 # ------------------------------------------------------------------------------------------- matchers

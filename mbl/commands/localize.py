@@ -133,13 +133,20 @@ def register(app: typer.Typer) -> None:
         if result["status"] == "ok":
             x, y, z = result["center_world"]
             console.print(f"ok: centre ({x:.2f}, {y:.2f}, {z:.2f}) m, lat {result['lat']:.6f} lon "
-                          f"{result['lon']:.6f}; {result['num_inliers']}/{result['num_matches']} inliers, "
-                          f"{result['runtime_s']['total']:.1f} s", highlight=False, soft_wrap=True)
+                          f"{result['lon']:.6f}; {result['num_inliers']}/{result['num_matches']} inliers"
+                          f"{second_look_note(result)}, {result['runtime_s']['total']:.1f} s", highlight=False,
+                          soft_wrap=True)
         else:
             console.print(f"failed: {result['reason']}", highlight=False, soft_wrap=True, markup=False)
             for hint in (heading_hint(result), None if relight else moved_sun_hint(query, map_path, result)):
                 if hint:
                     console.print(hint, highlight=False, soft_wrap=True, markup=False)
+
+
+def second_look_note(result: dict) -> str:
+    """', refined by the second look from N inliers' when the map seen from the pose gave the pose."""
+    look = result.get("second_look")
+    return f", refined by the second look from {look['num_inliers']}" if look and look["used"] else ""
 
 
 def heading_hint(result: dict) -> str | None:

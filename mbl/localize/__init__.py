@@ -8,6 +8,7 @@
     windows  each map window read (from the map or its relit area), skipped when its elevation is invalid
              or it is mostly shadow, encoded (or taken from the feature cache), matched, back-projected
     pose     the most confident matches of all windows through RANSAC-PnP, its evidence and the verdict
+    view     the second look: the map seen from that pose, matched again, the pose solved again
     picture  the matches drawn (`viz`)
 with its settings in `config` (LocalizeConfig, by name or from a TOML file). The result is a JSON-ready
 dict; failing to localize is a result (`status` "failed" with a `reason`), bad input raises `UserError`.
@@ -24,7 +25,9 @@ import math
 import os
 import resource
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
+
+import numpy as np
 
 from martian_cli.errors import UserError
 from martian_cli.fileio import write_json
@@ -42,9 +45,10 @@ from .inputs import (
     resolve_map_sun,  # mbl.fly.flight imports it from here
 )
 from .picture import draw_matches
-from .pose import pose_fields, solve_pose, verdict
+from .pose import free_pose, pose_fields, solve_pose, verdict
 from .query import prepare, query_problem
-from .windows import map_reader, match_windows, no_match_reason, open_cache, relit_area, window_counts
+from .view import better, refined_fields, second_look
+from .windows import map_intensity, map_reader, match_windows, no_match_reason, open_cache, relit_area, window_counts
 
 __all__ = ["CONFIGS", "LocalizeConfig", "load_config", "localize", "resolve_map_sun"]
 
@@ -140,6 +144,18 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
     fields = pose_fields(sol, counts, cam, cfg, grid, elevation)
     if viz is not None and fields["windows_used"]:
         draw_matches(viz, inputs.image, cam, sol, grid, elevation)
+    # -- the second look: the map seen from that pose, matched again; it refines the pose, the verdict
+    # stays the first pass's (the acceptance is calibrated on its evidence)
+    if cfg.view_radius_px > 0 and sol.pnp.ok:
+        t = time.perf_counter()
+        look = second_look(sol.pnp, float(np.median(sol.pts[sol.inliers][:, 2])), m, inputs.map_path, relit, box,
+                           grid, elevation, map_intensity(inputs.map_path), prepared, cam, cfg, sol.gravity_cam,
+                           free_pose)
+        times["second_look"] = time.perf_counter() - t
+        fields["second_look"] = {**look.to_dict(sol.pnp.center_world), "used": better(sol.pnp, look)}
+        if fields["second_look"]["used"]:
+            sol = replace(sol, pnp=look.pnp)
+            fields.update(refined_fields(look, cam, cfg, sol.gravity_cam))
     prior_box = None if prior is None else area.grid(grid).bounds
     label = variant_name(m.name, relight, tilt_prior_deg is not None)
     reason, pose = verdict(sol, fields.get("evidence"), label, cfg, prior_box, grid)

@@ -82,13 +82,18 @@ def map_reader(map_path: Path, relit: np.ndarray | None = None, box: PixelBox | 
     """window -> its map pixels as uint8 (one intensity scale for the whole map: its declared bit depth,
     else the one its values fill; a float map's white from its largest value), read from the GeoTIFF, or
     cut from `relit` (the map's pixels in `box`)."""
-    dtype = read_dtype(map_path)
-    bits = declared_bits(map_sidecar(map_path), dtype, lambda: sample_max(map_path))
-    white = float_white(sample_max(map_path)) if np.dtype(dtype).kind == "f" else None
+    bits, white = map_intensity(map_path)
     if relit is None:
         return lambda w: to_uint8(read_geotiff(map_path, w.box.origin_size()).data, bits, white)
     return lambda w: to_uint8(relit[w.row0 - box.r0:w.row0 - box.r0 + w.height, w.col0 - box.c0:w.col0 - box.c0 + w.width],
                               bits, white)
+
+
+def map_intensity(map_path: Path) -> tuple[int, float | None]:
+    """The map's one intensity scale, as `to_uint8` takes it: (declared or filled bit depth, a float map's white)."""
+    dtype = read_dtype(map_path)
+    bits = declared_bits(map_sidecar(map_path), dtype, lambda: sample_max(map_path))
+    return bits, float_white(sample_max(map_path)) if np.dtype(dtype).kind == "f" else None
 
 
 def window_counts(total: int) -> dict:

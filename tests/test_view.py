@@ -1,0 +1,79 @@
+"""The second look (`mbl.localize.view`): the map seen from a pose, matched again, refines a pose a few
+metres off and finds nothing to agree with one far off; `localize` reports it and keeps the first pass's
+verdict."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from martian_cli.geotiff import read_grid
+from mbl.geometry import PnPResult, open_elevation
+from mbl.localize import LocalizeConfig, localize
+from mbl.localize.pose import free_pose
+from mbl.localize.query import prepare
+from mbl.localize.view import better, second_look
+from mbl.localize.windows import map_intensity
+from mbl.matchers import make_matcher
+from mbl.search import PixelBox
+
+
+@pytest.fixture(scope="module")
+def looker(scene):
+    """second_look on the scene's query with SIFT, from any pose."""
+    cfg = LocalizeConfig()
+    m = make_matcher("sift")
+    cfg = cfg.for_matcher(m)
+    grid = read_grid(scene.map)
+    box = PixelBox(0, 0, grid.width, grid.height)
+    elevation = open_elevation(scene.map, grid, grid.bounds, scene.dtm)
+    image = cv2.imread(str(scene.query), cv2.IMREAD_GRAYSCALE)
+    query = prepare(image, None, m, cfg)
+    ground = float(scene.C[2] - 40.0)
+
+    def look(R, C, **kw):
+        pose = PnPResult(True, R_world_from_cam=np.asarray(R, float), center_world=np.asarray(C, float),
+                         inliers=np.ones(20, bool))
+        c = LocalizeConfig(**{**cfg.__dict__, **kw})
+        return second_look(pose, ground, m, scene.map, None, box, grid, elevation, map_intensity(scene.map), query,
+                           scene.cam, c, None, free_pose)
+    return look
+
+
+def test_a_pose_a_few_metres_and_a_degree_off_is_refined(looker, scene):
+    R_off = scene.R @ cv2.Rodrigues(np.radians([1.0, -0.7, 0.3]))[0]  # tilt traded against position, as PnP does
+    view = looker(R_off, scene.C + np.array([2.0, -1.5, 0.8]))
+    assert view.pnp is not None and view.pnp.ok
+    assert np.linalg.norm(view.pnp.center_world - scene.C) < 0.3
+    assert view.num_near >= 50 and int(view.pnp.inliers.sum()) >= 50
+    first = PnPResult(True, inliers=np.ones(20, bool))
+    assert better(first, view)
+
+
+@pytest.mark.parametrize("offset", [(40.0, 25.0, 0.0), (-20.0, 0.0, 0.0)])
+def test_a_pose_far_off_finds_nothing_to_agree_with_it(looker, scene, offset):
+    """Matches near where a wrong pose puts them are few and disagree: no pose, nothing replaced."""
+    view = looker(scene.R, scene.C + np.array(offset))
+    assert view.num_matches > 0 and view.num_near < 8
+    assert view.pnp is None and not better(PnPResult(True, inliers=np.ones(20, bool)), view)
+
+
+def test_the_radius_keeps_only_matches_near_the_pose(looker, scene):
+    view = looker(scene.R, scene.C + np.array([6.0, 0.0, 0.0]), view_radius_px=2.0)
+    wide = looker(scene.R, scene.C + np.array([6.0, 0.0, 0.0]))
+    assert view.num_near < wide.num_near
+
+
+def test_localize_reports_the_second_look_and_it_can_be_turned_off(scene):
+    r = localize(scene.query, scene.map, dtm=scene.dtm, matcher="sift")
+    assert r["status"] == "ok"
+    look = r["second_look"]
+    assert look["num_matches"] >= look["num_near"] >= look["num_inliers"] > 0
+    assert look["used"] == (look["num_inliers"] > r["num_inliers"])
+    assert "second_look" in r["runtime_s"]
+    assert np.linalg.norm(np.array(r["center_world"]) - scene.C) < 0.5
+    off = localize(scene.query, scene.map, dtm=scene.dtm, matcher="sift", config=LocalizeConfig(view_radius_px=0))
+    assert "second_look" not in off and "second_look" not in off["runtime_s"]
+    # the verdict is the first pass's: the same evidence, the same confidence
+    assert off["evidence"] == r["evidence"]
