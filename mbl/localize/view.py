@@ -88,6 +88,8 @@ def second_look(pnp: PnPResult, ground_z: float, m: Matcher, map_path, relit: np
     near = np.linalg.norm(mt.kpts_query - mt.kpts_window, axis=1) <= cfg.view_radius_px
     kw = mt.kpts_window[near]
     c, r = sample_pixels(col, kw[:, 0], kw[:, 1]), sample_pixels(row, kw[:, 0], kw[:, 1])
+    lost = ~(np.isfinite(c) & np.isfinite(r))  # rays that met no elevation: off every raster
+    c, r = np.where(lost, -1.0, c), np.where(lost, -1.0, r)
     x, y = sgrid.pixel_to_world(c, r)
     pts = np.stack([x, y, sample_pixels(z, c, r)], axis=1)
     uv = mt.kpts_query[near] @ query.A_inv[:2, :2].T + query.A_inv[:2, 2]
