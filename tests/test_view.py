@@ -77,3 +77,19 @@ def test_localize_reports_the_second_look_and_it_can_be_turned_off(scene):
     assert "second_look" not in off and "second_look" not in off["runtime_s"]
     # the verdict is the first pass's: the same evidence, the same confidence
     assert off["evidence"] == r["evidence"]
+
+
+def test_a_pose_the_second_look_cannot_find_again_is_refused(scene, monkeypatch):
+    """The verdict's own test: where the map seen from the pose gives no pose, the pose is kept as a
+    candidate, never as centre_world."""
+    import sys
+
+    from mbl.localize.view import View
+
+    loc = sys.modules["mbl.localize"]
+    monkeypatch.setattr(loc, "second_look", lambda *a, **k: View(None, 40, 3, np.zeros((0, 3)), np.zeros((0, 2))))
+    r = localize(scene.query, scene.map, dtm=scene.dtm, matcher="sift")
+    assert r["status"] == "failed" and "center_world" not in r
+    assert r["reason"].startswith("the second look disagrees: of 40 matches") and "3 lie near" in r["reason"]
+    assert np.linalg.norm(np.array(r["candidate_center_world"]) - scene.C) < 2.0
+    assert r["second_look"]["used"] is False

@@ -47,7 +47,7 @@ from .inputs import (
 from .picture import draw_matches
 from .pose import free_pose, pose_fields, solve_pose, verdict
 from .query import prepare, query_problem
-from .view import better, refined_fields, second_look
+from .view import better, disagreement, refined_fields, second_look
 from .windows import map_intensity, map_reader, match_windows, no_match_reason, open_cache, relit_area, window_counts
 
 __all__ = ["CONFIGS", "LocalizeConfig", "load_config", "localize", "resolve_map_sun"]
@@ -144,8 +144,10 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
     fields = pose_fields(sol, counts, cam, cfg, grid, elevation)
     if viz is not None and fields["windows_used"]:
         draw_matches(viz, inputs.image, cam, sol, grid, elevation)
-    # -- the second look: the map seen from that pose, matched again; it refines the pose, the verdict
-    # stays the first pass's (the acceptance is calibrated on its evidence)
+    # -- the second look: the map seen from that pose, matched again; it refines the pose, and refuses
+    # one it finds no pose to agree with; otherwise the verdict is the first pass's (the acceptance is
+    # calibrated on its evidence)
+    contradicted = None
     if cfg.view_radius_px > 0 and sol.pnp.ok:
         t = time.perf_counter()
         look = second_look(sol.pnp, float(np.median(sol.pts[sol.inliers][:, 2])), m, inputs.map_path, relit, box,
@@ -153,12 +155,13 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
                            free_pose)
         times["second_look"] = time.perf_counter() - t
         fields["second_look"] = {**look.to_dict(sol.pnp.center_world), "used": better(sol.pnp, look)}
+        contradicted = disagreement(look)
         if fields["second_look"]["used"]:
             sol = replace(sol, pnp=look.pnp)
             fields.update(refined_fields(look, cam, cfg, sol.gravity_cam))
     prior_box = None if prior is None else area.grid(grid).bounds
     label = variant_name(m.name, relight, tilt_prior_deg is not None)
-    reason, pose = verdict(sol, fields.get("evidence"), label, cfg, prior_box, grid)
+    reason, pose = verdict(sol, fields.get("evidence"), label, cfg, prior_box, grid, contradicted)
     return _finish(record, times, t_start, out, reason, **pose, **fields)
 
 

@@ -113,15 +113,16 @@ def pose_fields(sol: PoseSolution, counts: dict, cam: PinholeCamera, cfg: Locali
 
 
 def verdict(sol: PoseSolution, evidence: dict | None, matcher_label: str, cfg: LocalizeConfig, prior_box,
-            grid: Grid) -> tuple[str | None, dict]:
+            grid: Grid, disagreement: str | None = None) -> tuple[str | None, dict]:
     """Why no pose is given (None: one is) and the fields that carry the pose. A pose the acceptance test
-    refuses stays in the result apart from an accepted one, for a user who wants to look."""
+    refuses stays in the result apart from an accepted one, for a user who wants to look. `disagreement`:
+    why the second look contradicts the pose (`view.disagreement`), a refusal of its own."""
     pnp = sol.pnp
     if not pnp.ok:
         return pnp.reason, {}
     R = [[float(v) for v in row] for row in pnp.R_world_from_cam]
     C = [float(v) for v in pnp.center_world]
-    refused = judge(evidence, matcher_label, cfg.accept, pnp.center_world, prior_box, cfg.plausibility)
+    refused = judge(evidence, matcher_label, cfg.accept, pnp.center_world, prior_box, cfg.plausibility) or disagreement
     # which calibrated threshold the confidence met (or missed), for a user who wants another level
     accept = {"calibrated_as": matcher_label, "level": cfg.accept,
               "threshold": round(threshold(cfg.accept, matcher_label), 4)}
