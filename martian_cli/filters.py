@@ -27,3 +27,27 @@ def fill_nearest(a: np.ndarray) -> np.ndarray:
         return a
     idx = ndimage.distance_transform_edt(bad, return_distances=False, return_indices=True)
     return a[tuple(idx)]
+
+
+def fill_speckles(a: np.ndarray, max_cells: int) -> np.ndarray:
+    """Holes (non-finite) of at most `max_cells` connected cells filled with the mean of their finite
+    8-neighbours, repeated inwards; larger holes stay. A stereo DTM's speckle of one- or two-post holes
+    would otherwise spread through a bilinear resampling onto every map pixel beside it."""
+    bad = ~np.isfinite(a)
+    if not bad.any() or max_cells < 1:
+        return a
+    labels, n = ndimage.label(bad, structure=np.ones((3, 3)))
+    sizes = np.bincount(labels.ravel(), minlength=n + 1)
+    todo = bad & (sizes[labels] <= max_cells)
+    out = np.where(bad, 0.0, a).astype(np.float64)
+    known = (~bad).astype(np.float64)
+    kernel = np.ones((3, 3))
+    while todo.any():
+        s = ndimage.convolve(out * known, kernel, mode="constant")
+        c = ndimage.convolve(known, kernel, mode="constant")
+        ready = todo & (c > 0)
+        out[ready] = s[ready] / c[ready]
+        known[ready] = 1.0
+        todo &= ~ready
+    out[bad & ~(known > 0)] = np.nan
+    return out.astype(a.dtype, copy=False)

@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from martian_cli.errors import UserError
+from martian_cli.filters import fill_speckles
 from martian_cli.frames import Grid, PinholeCamera
 from martian_cli.geotiff import Raster, read_dtm_grid, read_geotiff, read_grid
 from martian_cli.layout import MapFiles, sidecar_of
@@ -32,6 +33,9 @@ class Elevation:
 
     def window(self, grid: Grid) -> np.ndarray:
         raise NotImplementedError
+
+
+SPECKLE_POSTS = 4  # a DTM hole of up to this many posts is filled from its neighbours (`fill_speckles`)
 
 
 class DtmElevation(Elevation):
@@ -52,9 +56,9 @@ class DtmElevation(Elevation):
         c0, r0 = max(0, int(np.floor(c0)) - 2), max(0, int(np.floor(r0)) - 2)
         c1, r1 = min(dtm_grid.width, int(np.ceil(c1)) + 3), min(dtm_grid.height, int(np.ceil(r1)) + 3)
         raster = read_geotiff(path, (c0, r0, c1 - c0, r1 - r0), elevation=True)
-        if raster.data.dtype.kind != "f":
-            raster = Raster(raster.data.astype(np.float32), raster.grid)
-        self.raster = raster
+        # speckle holes filled from their neighbours; holes of more posts stay, and windows over them
+        # are skipped (LocalizeConfig.max_invalid_elevation)
+        self.raster = Raster(fill_speckles(raster.data.astype(np.float32, copy=False), SPECKLE_POSTS), raster.grid)
         self.path = path
         self.source = f"dtm:{path}"
         self._z_top = z_top

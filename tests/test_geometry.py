@@ -47,6 +47,27 @@ def test_dtm_is_resampled_onto_map_windows(map_grid, dtm_path):
     assert elev.z_top == np.ceil(plane(109.5, Y_TOP - 159.5) + 1.0)  # the renderer's rule: top post + 1 m
 
 
+def test_a_dtms_speckle_holes_are_filled_and_a_large_hole_stays(tmp_path, map_grid):
+    """A stereo DTM with 3% of its posts missing at random: without the fill, bilinear resampling spreads
+    each hole over the map pixels around it (about 12% of them) and every window is skipped."""
+    g = Grid(-110.0, Y_TOP + 10.0, 1.0, 220, 170, CRS)
+    x, _ = g.pixel_to_world(np.arange(g.width), 0)
+    _, y = g.pixel_to_world(0, np.arange(g.height))
+    z = plane(x[None, :], y[:, None]).astype(np.float32)
+    rng = np.random.default_rng(3)
+    z[rng.random(z.shape) < 0.03] = np.nan
+    z[100:130, 60:100] = np.nan  # a 30 x 40 m hole: no elevation there, honestly
+    elev = DtmElevation(write_geotiff(tmp_path / "dtm.tif", z, g), map_grid, map_grid.bounds)
+    w = map_grid.window(0, 0, 400, 300)  # the north-west quarter, away from the large hole
+    zw = elev.window(w)
+    xw, _ = w.pixel_to_world(np.arange(400), 0)
+    _, yw = w.pixel_to_world(0, np.arange(300))
+    assert np.isfinite(zw).all()
+    np.testing.assert_allclose(zw, plane(xw[None, :], yw[:, None]), atol=0.06)  # within a post's slope
+    hole = elev.window(map_grid.window(4 * 55, 4 * 95, 4 * 30, 4 * 20))  # inside the large hole
+    assert np.isnan(hole).all()
+
+
 def test_dtm_in_another_crs_is_refused(tmp_path, map_grid):
     g = Grid(-110.0, Y_TOP + 10.0, 1.0, 220, 170, MarsCRS(lat_ts_deg=-5.0))
     path = write_geotiff(tmp_path / "other.tif", np.zeros((170, 220), np.float32), g)
