@@ -16,7 +16,7 @@ from martian_cli.fileio import atomic_path, read_json
 
 from . import warp
 from .preprocess import normalize_depth
-from .triplets import QUERY_ARRAYS, WINDOW_ARRAYS
+from .triplets import FORMAT, QUERY_ARRAYS, WINDOW_ARRAYS
 
 # I_C of a stored window: the product DTM's depth (what a flight has), or the renderer's true surface
 # (an oracle, `train --depth-input truth`: what a DTM that resolved every rock would give; never for flight)
@@ -53,6 +53,10 @@ class TripletDataset(torch.utils.data.Dataset):
             raise UserError(f"{self.folder}: no manifest.json; make triplets with `mars-mbl make-triplets`")
         manifest = read_json(path)
         self.meta = manifest.get("meta", {})
+        if self.meta.get("format") != FORMAT:
+            what = ("a `render dataset` folder" if "render" in self.meta else "not a triplets folder")
+            raise UserError(f"{self.folder}: {what} (its manifest.json is not of triplets); make triplets from it "
+                            f"first: mars-mbl make-triplets --renders {self.folder} --out TRIPLETS")
         self.entries: list[dict] = []  # index, file, slot in file, manifest entry
         i = 0
         for key in sorted(manifest.get("items", {})):
@@ -62,7 +66,9 @@ class TripletDataset(torch.utils.data.Dataset):
                     self.entries.append({"index": i, "file": item["file"], "slot": t, **entry})
                 i += 1
         if not self.entries:
-            raise UserError(f"{self.folder}: no {split} triplets; make more (or lower --val-fraction)")
+            which = {"train": "training", "val": "held-out", "all": ""}[split]
+            hint = "make some with mars-mbl make-triplets" if split == "all" else "make more, or change --val-fraction"
+            raise UserError(f"{self.folder}: holds no {which + ' ' if which else ''}triplets; {hint}")
 
     def __len__(self) -> int:
         return len(self.entries)

@@ -235,7 +235,17 @@ def _check_resume(out: Path, meta: dict) -> set[str]:
         return set()
     old = read_json(path)
     if old.get("meta") != meta:
-        raise UserError(f"{out}: holds triplets made with other settings; use a new --out or the same options")
+        items = old.get("items", {})
+        if not any(item.get("triplets") for item in items.values() if isinstance(item, dict)):
+            # a run that made no triplet leaves nothing to keep: start afresh with these settings
+            files = [out / item["file"] for item in items.values() if isinstance(item, dict) and item.get("file")]
+            for f in [*files, path, *sorted((out / "manifest.d").glob("*.json"))]:
+                f.unlink(missing_ok=True)
+            return set()
+        old_meta = old.get("meta", {})
+        differ = sorted(k for k in set(meta) | set(old_meta) if meta.get(k) != old_meta.get(k))
+        raise UserError(f"{out}: holds triplets made with other settings ({', '.join(differ)} differ); use a new "
+                        "--out or the same options")
     done = set()
     for key, item in old.get("items", {}).items():
         problem = _part_problem(out, item)

@@ -253,7 +253,24 @@ def test_resume_skips_done_parts_and_refuses_other_settings(renders, tmp_path):
     assert all((out / "parts" / n).stat().st_mtime_ns == t for n, t in first.items())
     assert len(TripletDataset(out, "all")) == 18
     res = run_cli("--renders", renders, "--out", out, *BASE, "--seed", "5")
-    assert res.exit_code == 2 and "other settings" in res.output
+    assert res.exit_code == 2 and "other settings (seed differ)" in res.output
+
+
+def test_a_run_that_makes_no_triplet_is_exit_2_and_leaves_the_folder_reusable(renders, tmp_path):
+    """Windows cut at a 300-400 m altitude's scale, nine tenths inside a 35-44 m query's footprint, fit
+    nowhere: exit 2 naming the options to check; the right options then run in the same folder."""
+    out = tmp_path / "t"
+    wrong = [{ALT: "300,400", "0.3": "0.9"}.get(a, a) for a in BASE]
+    res = run_cli("--renders", renders, "--out", out, *wrong)
+    assert res.exit_code == 2 and "holds no triplets" in res.output
+    assert "--altitude-range" in res.output and "--min-overlap" in res.output
+    res = run_cli("--renders", renders, "--out", out, *BASE)
+    assert res.exit_code == 0 and len(TripletDataset(out, "all")) == 18
+
+
+def test_a_renders_folder_given_as_triplets_is_one_line(renders):
+    with pytest.raises(UserError, match="make triplets from it first: mars-mbl make-triplets --renders"):
+        TripletDataset(renders, "all")
 
 
 def test_sun_offset_filter_and_wrap(renders, tmp_path):

@@ -69,6 +69,10 @@ def register(app: typer.Typer) -> None:
         out.print(f"wrote {info['written']} triplets in {info['parts']} parts to {info['out']} (shard "
                   f"{info['shard']}, {info['pairs']} query-map pairs); the folder now holds "
                   f"{info['total_triplets']} triplets", highlight=False)
+        why = (f"{info['not_found']} windows had no placement inside the map with the overlap and depth coverage "
+               "asked for: queries near the map edge, --min-overlap too high, or --altitude-range (the ground scale "
+               "windows are cut at) not covering the queries' altitudes")
+        if info["total_triplets"] == 0 and info["shard"] == "0/1":  # (a shard's siblings may still add some)
+            raise UserError(f"{info['out']} holds no triplets: {why}")
         if info["not_found"]:
-            out.print(f"{info['not_found']} windows had no placement inside the map with the overlap and depth "
-                      "coverage asked for (queries near the map edge, or --min-overlap too high)", highlight=False)
+            out.print(why, highlight=False, soft_wrap=True)
