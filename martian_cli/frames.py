@@ -269,9 +269,16 @@ def camera_from_dict(d: dict, where: str = "camera") -> PinholeCamera:
         raise UserError(f"{where}: lens distortion ({', '.join(distortion)}) is not modelled: undistort the image "
                         "first (e.g. cv2.undistort) and give the pinhole intrinsics of the result")
     try:
+        if d.get("model", "pinhole") == "orthographic":  # a map's sidecar: QUERY and --map swapped?
+            raise UserError(f"{where}: an orthographic camera, as a map's sidecar has; is this a map? (the query "
+                            "comes first, the map after --map); a query needs a pinhole camera")
         if d.get("model", "pinhole") != "pinhole":
             raise UserError(f"{where}: camera model {d['model']!r} is not supported; give a pinhole camera")
-        if all(k in d for k in ("fx", "fy", "cx", "cy")):
+        pinhole = ("fx", "fy", "cx", "cy")
+        if any(k in d for k in pinhole) and not all(k in d for k in pinhole):
+            raise UserError(f"{where}: the pinhole intrinsics lack {', '.join(k for k in pinhole if k not in d)} "
+                            "(pixels; the principal point of an image W x H px is often (W-1)/2, (H-1)/2)")
+        if all(k in d for k in pinhole):
             cam = PinholeCamera.from_dict(d)
         elif "K" in d:
             K = np.asarray(d["K"], dtype=np.float64).reshape(3, 3)

@@ -178,8 +178,8 @@ class SiteRenderer:
         """The map grid: the site's ortho grid (or one of pixel `res` anchored on it), cropped to `region`
         (xmin, ymin, xmax, ymax in world metres) and snapped outward to whole pixels."""
         g0 = read_grid(self.site.path("ortho"))
-        res = float(res or g0.res)
-        if res <= 0:
+        res = float(g0.res if res is None else res)
+        if not res > 0:
             raise UserError(f"--res {res}: map resolution must be positive (metres per pixel)")
         sb = self.bounds
         region = region or sb

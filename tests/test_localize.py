@@ -343,6 +343,10 @@ def test_camera_json_forms():
     assert camera_from_dict(k, "x") == MARTIAN_CAMERA
     with pytest.raises(UserError, match="not supported"):
         camera_from_dict({**cam, "model": "fisheye"}, "x")
+    with pytest.raises(UserError, match="lack cx, cy"):
+        camera_from_dict({"width": 500, "height": 333, "fx": 300, "fy": 300}, "x")
+    with pytest.raises(UserError, match="is this a map"):
+        camera_from_dict({"camera": {"model": "orthographic", "width": 64, "height": 64}}, "x")
 
 
 def test_feature_cache_keys_on_map_file_and_matcher(tmp_path):

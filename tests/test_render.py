@@ -356,6 +356,8 @@ def test_vertex_budget_coarsens_the_mesh(tiny_site):
     (["--el", 0], "elevation must be > 0"),
     (["--el", "nan"], "elevation must be > 0"),
     (["--az", "inf"], "finite"),
+    (["--res", 0], "--res 0.0: map resolution must be positive"),
+    (["--res", "nan"], "map resolution must be positive"),
 ])
 def test_tile_and_sun_are_range_checked(render_cli, tiny_site, tmp_path, no_blender, args, message):
     base = {"--el": 10, "--az": 0}

@@ -233,3 +233,15 @@ def test_cli_non_finite_lat_lon_is_one_line_and_prints_nothing_else(cli, args, o
     assert res.exit_code == 2, res.output
     assert res.output.strip().startswith("error:") and len(res.output.strip().splitlines()) == 1, res.output
     assert option in res.output and "finite" in res.output
+
+
+def test_cli_longitude_beyond_a_turn_is_refused(cli):
+    res = cli("--lat", "18.43", "--lon", "1e20", "--utc", "2031-05-10T12:00:00Z")
+    assert res.exit_code == 2 and "-360..360" in res.output and len(res.output.strip().splitlines()) == 1
+
+
+def test_cli_at_a_pole_the_azimuth_is_undefined(cli):
+    res = cli("--lat", "90", "--lon", "10", "--utc", "2031-05-10T12:00:00Z", "--json")
+    assert res.exit_code == 0 and json.loads(res.output)["azimuth_deg"] is None
+    res = cli("--lat", "-90", "--lon", "10", "--utc", "2031-05-10T12:00:00Z")
+    assert res.exit_code == 0 and "azimuth    undefined at a pole" in res.output

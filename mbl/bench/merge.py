@@ -28,6 +28,8 @@ def merge_results(folders: list[str | os.PathLike], into: str | os.PathLike | No
         raise UserError("name at least one results folder to merge")
     configs = []
     for f in folders:
+        if not f.is_dir():
+            raise UserError(f"{f}: no such folder")
         if not (f / "config.json").exists():
             raise UserError(f"{f}: no config.json; it is not a `mars-mbl bench accuracy` results folder "
                             "(an analysis such as altitude is rebuilt by rerunning its accuracy command)")

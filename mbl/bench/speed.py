@@ -308,7 +308,7 @@ def speed_markdown(report: dict) -> str:
         f"overlap), " + (f"median of {s['grid_repeats']} runs" if s["grid_repeats"] else "not timed (--grid-repeats 0)")
         + ". Peak memory: "
         + ("peak allocated GPU memory." if report["device"] == "cuda" else "the process's peak resident set (RSS).")
-        + " Command: `mars-mbl bench speed`.",
+        + " Settings: speed.json.",
         "",
         "| model (config) | params [M] | forward per pair [ms] | paper, Jetson [ms] | query side [ms] | map side "
         "per window [ms] | joint stage per window [ms] | matches per pair | peak memory, forward [MiB] |",

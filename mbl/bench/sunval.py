@@ -175,7 +175,7 @@ def _table(title: str, what: str, summary: dict, fmt) -> list[str]:
 
 def _markdown(result: dict, by_az: dict, by_el: dict) -> str:
     pct = lambda s: f"{100 * s['p3']:.1f}%"  # noqa: E731
-    lines = [f"# Match precision by sun change ({result['pairs']} held-out triplets of {result['triplets']})", "",
+    lines = [f"# Match precision by sun change ({result['pairs']} triplets of {result['triplets']})", "",
              "Precision at 3 px over the matches with a true warp; the renderer's geometry is the judge.", ""]
     lines += _table("P@3px by azimuth change", "abs dAZ {b} deg", by_az, pct)
     lines += _table("P@3px by map sun elevation", "map EL {b:g}", by_el, pct)

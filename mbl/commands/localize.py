@@ -25,7 +25,7 @@ def register(app: typer.Typer) -> None:
                     "time (docs/results.md)")
 
     @app.command("localize")
-    @user_errors
+    @user_errors(interrupted="interrupted; nothing was written (a --cache keeps the map features made so far)")
     def localize_cmd(
         query: Path = typer.Argument(..., help="Query image: PNG, TIFF or JPEG, 8 or 16 bits (a 10- or 12-bit camera in a 16-bit file is read as such); colour is averaged to grey."),
         map_path: Path = typer.Option(..., "--map", help="Georeferenced grayscale map GeoTIFF (e.g. maps/NAME.tif)."),

@@ -69,7 +69,7 @@ def register(app: typer.Typer) -> None:
                              "(a single render starts over; `render dataset` resumes)")
     def render_cmd(
         ctx: typer.Context,
-        el: float = typer.Option(None, "--el", help="Sun elevation above the horizon, degrees (0..90)."),
+        el: float = typer.Option(None, "--el", help="Sun elevation above the horizon, degrees, (0, 90]."),
         az: float = typer.Option(None, "--az", help="Sun azimuth, degrees (see --az-convention)."),
         az_convention: str = typer.Option("compass", "--az-convention", help=AZ_CONV_HELP),
         utc: str = typer.Option(None, "--utc", help="Sun from this UTC instant (ISO 8601) at the site's lat/lon."),
@@ -135,7 +135,7 @@ def register(app: typer.Typer) -> None:
         map_az: str = typer.Option(None, "--map-az", help="Map sun azimuths, degrees: a list 0,90,180,270 or START:STOP:STEP, e.g. 0:360:22.5."),
         res: float = typer.Option(None, "--res", help="Map resolution, metres per pixel (default the site ortho's)."),
         region: str = typer.Option(None, "--region", help="Map region XMIN,YMIN,XMAX,YMAX, world metres (default the whole site)."),
-        az_convention: str = typer.Option(None, "--az-convention", help=AZ_CONV_HELP),
+        az_convention: str = typer.Option(None, "--az-convention", help=az_convention_help("--obs-az and --map-az are")),
         engine: str = typer.Option(None, "--engine", help=ENGINE_HELP),
         device: str = typer.Option(None, "--device", help=DEVICE_HELP),
         samples: int = typer.Option(None, "--samples", help="Cycles samples per pixel (default 16)."),

@@ -13,13 +13,16 @@ from martian_cli.sun import format_hms, solar_irradiance_w_m2, sun_for
 
 from .common import out, user_errors
 
+POLE_DEG = 90.0 - 1e-9  # latitudes this close to a pole have no azimuth
+
 
 def register(app: typer.Typer) -> None:
     @app.command("sun")
     @user_errors
     def sun_cmd(
         lat: float = typer.Option(..., help="Site latitude, planetocentric degrees north (-90..90)."),
-        lon: float = typer.Option(..., help="Site longitude, degrees east."),
+        lon: float = typer.Option(..., help="Site longitude, degrees east (-360..360: 0..360 east, or negative "
+                                             "for west)."),
         date: str = typer.Option(None, help="Earth date YYYY-MM-DD (UTC); use with --lmst."),
         lmst: str = typer.Option(None, help="Local mean solar time at the site, HH:MM[:SS] Mars hours; use with --date."),
         utc: str = typer.Option(None, help="UTC instant, ISO 8601 (e.g. 2031-05-10T12:00:00Z), instead of --date/--lmst."),
@@ -38,9 +41,12 @@ def register(app: typer.Typer) -> None:
         for option, value in (("--lat", lat), ("--lon", lon)):
             if not math.isfinite(value):
                 raise UserError(f"{option} {value}: must be a finite number of degrees")
+        if abs(lon) > 360.0:
+            raise UserError(f"--lon {lon:g}: must lie in -360..360 degrees (east positive)")
         sun = sun_for(lat, lon, utc=utc, date=date, lmst=lmst)
         when = sun.utc
-        az = az_convention.from_compass(sun.azimuth_deg)
+        # at a pole every direction is the same one (south from the north pole): no azimuth
+        az = None if abs(lat) >= POLE_DEG else az_convention.from_compass(sun.azimuth_deg)
         az_words = "clockwise from north" if az_convention is AzConvention.compass else "counterclockwise from east"
         if as_json:
             typer.echo(json.dumps({
@@ -55,4 +61,5 @@ def register(app: typer.Typer) -> None:
         out.print(f"LMST       {format_hms(sun.lmst_hours)}   LTST {format_hms(sun.ltst_hours)}", highlight=False)
         out.print(f"Ls         {sun.ls_deg:.2f} deg   sun distance {sun.heliocentric_distance_au:.4f} AU", highlight=False)
         out.print(f"elevation  {sun.elevation_deg:.2f} deg", highlight=False)
-        out.print(f"azimuth    {az:.2f} deg ({az_convention.value}: {az_words})", highlight=False)
+        out.print("azimuth    undefined at a pole" if az is None else
+                  f"azimuth    {az:.2f} deg ({az_convention.value}: {az_words})", highlight=False)
