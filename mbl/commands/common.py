@@ -13,8 +13,8 @@ from rich.markup import escape
 from martian_cli.errors import UserError
 from martian_cli.frames import AzConvention
 
-console = Console(stderr=True)
-out = Console()
+console = Console(stderr=True, soft_wrap=True)  # messages are never hard-wrapped: a terminal wraps, a log keeps lines
+out = Console(soft_wrap=True)
 
 
 def fail(message: str) -> "typer.Exit":
