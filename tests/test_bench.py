@@ -92,6 +92,7 @@ def test_tiny_run_writes_errors_summary_and_plots(results):
     summary = (folder / "summary.md").read_text()
     assert "| el40 |" in summary and "paper @1 m" in summary and "counterclockwise from east" in summary
     assert "mars-mbl bench accuracy --experiment sun-el" in summary
+    assert "--conditions el2,el40 " in summary  # the folder's two of six: a rerun of the line makes the same
     # the glance table counts the same rows: el40's two queries all within 1 m
     glance = next(line for line in summary.splitlines() if line.startswith("| el40 | EL 40"))
     assert "| 2/2 (" in glance

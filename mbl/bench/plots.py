@@ -44,6 +44,14 @@ def accuracy_at(rows: list[dict], threshold_m: float) -> float:
     return float(np.mean(e <= threshold_m)) if e.size else math.nan
 
 
+def _legend(axes, **kw) -> None:
+    """The legend on the first panel that drew a labelled line (an empty altitude bin draws none)."""
+    for ax in axes:
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7, **kw)
+            return
+
+
 def _save(fig, path: str | os.PathLike) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
@@ -81,7 +89,7 @@ def cdf_plot(rows: list[dict], conditions: list[Condition], matchers: list[str],
         ax.grid(alpha=0.3)
         ax.set_xlabel("localization error [m]", fontsize=8)
         ax.set_ylabel("fraction of queries", fontsize=8)
-    axes[0].legend(fontsize=7, loc="lower right")
+    _legend(axes, loc="lower right")
     fig.suptitle(f"{title}\n{AZ_LABEL}", fontsize=9)
     _save(fig, path)
 
@@ -107,6 +115,6 @@ def accuracy_plot(rows: list[dict], conditions: list[Condition], matchers: list[
         ax.grid(alpha=0.3)
         ax.set_xlabel(x_label, fontsize=8)
         ax.set_ylabel(f"@{threshold_m:g} m accuracy [%]", fontsize=8)
-    axes[0].legend(fontsize=7)
+    _legend(axes)
     fig.suptitle(f"{title}\n{AZ_LABEL}", fontsize=9)
     _save(fig, path)

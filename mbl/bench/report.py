@@ -50,15 +50,25 @@ def write_errors_csv(path: Path, rows: list[dict], fields: tuple[str, ...]) -> N
         tmp.write_text(buf.getvalue())
 
 
-def command_of(config: dict, out: Path, experiment: str) -> str:
-    """The command line that reproduces a results folder (the protocol's overrides, if any, noted)."""
+def command_of(config: dict, out: Path, experiment: str, conditions: tuple[str, ...] = ()) -> str:
+    """The command line that reproduces a results folder (the protocol's overrides, if any, noted);
+    `conditions`: the folder's, named unless they are all of the experiment's."""
     p = config["protocol"]
     named = json.loads(json.dumps(PROTOCOLS[p["name"]].to_dict()))  # as stored: tuples become lists
     overrides = sorted(k for k in p if k not in ("queries", "site_seed") and p[k] != named[k])
     seed = f"--site-seed {p['site_seed']} " if p["site_seed"] != named["site_seed"] else ""
     cmd = (f"mars-mbl bench accuracy --experiment {experiment} --protocol {p['name']} {seed}"
-           f"--queries {p['queries']} --matchers {','.join(config['matchers'])} --out {out}")
+           + (f"--conditions {','.join(conditions)} " if conditions else "")
+           + f"--queries {p['queries']} --matchers {','.join(config['matchers'])} --out {out}")
     return cmd + (f"  (plus library overrides of {', '.join(overrides)})" if overrides else "")
+
+
+def _named_conditions(exp: Experiment) -> tuple[str, ...]:
+    """The conditions a report covers, when they are not all of its experiment's (else none: the default)."""
+    if exp.parts:
+        return ()
+    keys = tuple(c.key for c in exp.conditions)
+    return () if set(keys) == {c.key for c in get_experiment(exp.name).conditions} else keys
 
 
 def write_report(folder: Path, sources: list[Path], exp: Experiment, asked: tuple[str, ...] = ()) -> dict:
@@ -143,7 +153,7 @@ def _summary(folder: Path, rows, exp: Experiment, configs, matchers, bins, plots
     p = cfg["protocol"]
     site = cfg["renders"]["site"]
     r = cfg["renders"]["render"]
-    lines = [f"# {exp.name}: {exp.title}", "", f"Made by: `{command_of(cfg, folder.parent, exp.name)}`", "",
+    lines = [f"# {exp.name}: {exp.title}", "", f"Made by: `{command_of(cfg, folder.parent, exp.name, _named_conditions(exp))}`", "",
         f"- Site: synthetic benchmark site (seed {site['seed']}, never used for training), {site['size_m']:g} m "
         f"square, centred at {site['center_lat']} N {site['center_lon']} E; ortho baked at LMST "
         f"{site['bake_sun']['lmst']} ({site['bake_sun']['elevation_deg']:.1f} EL).",
