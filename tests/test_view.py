@@ -48,7 +48,7 @@ def test_a_pose_a_few_metres_and_a_degree_off_is_refined(looker, scene):
     assert np.linalg.norm(view.pnp.center_world - scene.C) < 0.3
     assert view.num_near >= 50 and int(view.pnp.inliers.sum()) >= 50
     first = PnPResult(True, inliers=np.ones(20, bool))
-    assert better(first, view)
+    assert better(first, view, 24) and not better(first, view, int(view.pnp.inliers.sum()) + 1)
 
 
 @pytest.mark.parametrize("offset", [(40.0, 25.0, 0.0), (-20.0, 0.0, 0.0)])
@@ -56,7 +56,7 @@ def test_a_pose_far_off_finds_nothing_to_agree_with_it(looker, scene, offset):
     """Matches near where a wrong pose puts them are few and disagree: no pose, nothing replaced."""
     view = looker(scene.R, scene.C + np.array(offset))
     assert view.num_matches > 0 and view.num_near < 8
-    assert view.pnp is None and not better(PnPResult(True, inliers=np.ones(20, bool)), view)
+    assert view.pnp is None and not better(PnPResult(True, inliers=np.ones(20, bool)), view, 24)
 
 
 def test_the_radius_keeps_only_matches_near_the_pose(looker, scene):
@@ -70,7 +70,7 @@ def test_localize_reports_the_second_look_and_it_can_be_turned_off(scene):
     assert r["status"] == "ok"
     look = r["second_look"]
     assert look["num_matches"] >= look["num_near"] >= look["num_inliers"] > 0
-    assert look["used"] == (look["num_inliers"] > r["num_inliers"])
+    assert look["used"] == (look["num_inliers"] > max(r["num_inliers"], 23))
     assert "second_look" in r["runtime_s"]
     assert np.linalg.norm(np.array(r["center_world"]) - scene.C) < 0.5
     off = localize(scene.query, scene.map, dtm=scene.dtm, matcher="sift", config=LocalizeConfig(view_radius_px=0))

@@ -154,7 +154,7 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
                            grid, elevation, map_intensity(inputs.map_path), prepared, cam, cfg, sol.gravity_cam,
                            free_pose)
         times["second_look"] = time.perf_counter() - t
-        fields["second_look"] = {**look.to_dict(sol.pnp.center_world), "used": better(sol.pnp, look)}
+        fields["second_look"] = {**look.to_dict(sol.pnp.center_world), "used": better(sol.pnp, look, cfg.view_min_inliers)}
         contradicted = disagreement(look)
         if fields["second_look"]["used"]:
             sol = replace(sol, pnp=look.pnp)

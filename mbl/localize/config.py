@@ -57,6 +57,9 @@ class LocalizeConfig:
     # matches farther than view_radius_px (prepared query px) from where the pose puts them are dropped.
     # 0: off (one pass, as the acceptance was calibrated; the second look changes the pose, not the verdict)
     view_radius_px: float = 24.0
+    # ... and its pose replaces the first only from at least this many inliers (and more than the first's):
+    # started 9-59 m off on purpose, it found poses 7-14 m off from 9-13 inliers (docs/results.md)
+    view_min_inliers: int = 24
     tilt_prior_sigma_deg: float = 0.5  # the attitude's accuracy (1 sigma) when a tilt prior is given (IMU)
     # the DTM's vertical error (1 sigma, m) at the footprint's scale, carried into the position covariance;
     # 0: the covariance is PnP's alone, as the acceptance was calibrated (benchmark DTMs: 0.25 m noise)
@@ -121,7 +124,7 @@ RANGES = {
     "max_invalid_elevation": (0.0, 1.0), "max_shadow": (0.0, 1.0), "shadow_intensity": (0, 254),
     "top_k_per_window": (1, None), "conf_threshold": (0.0, 1.0), "conf_step": (1e-3, 1.0), "min_matches": (1, None),
     "ransac_iterations": (1, None), "ransac_reproj_px": (1e-3, None), "ransac_confidence": (0.5, 0.999999),
-    "level_seed_px": (0.0, None), "view_radius_px": (0.0, None),
+    "level_seed_px": (0.0, None), "view_radius_px": (0.0, None), "view_min_inliers": (4, None),
     "tilt_prior_sigma_deg": (1e-3, 45.0), "min_inliers": (4, None), "batch_size": (1, None),
     "min_query_px": (8, None), "query_max_shadow": (0.0, 1.0), "query_min_std": (0.0, 255.0),
     "relight_margin_m": (0.0, None), "dtm_sigma_m": (0.0, 1000.0),

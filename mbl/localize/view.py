@@ -115,11 +115,13 @@ def disagreement(view: View) -> str | None:
             f"{view.num_near} lie near where it puts them, and they give no pose")
 
 
-def better(first: PnPResult, view: View) -> bool:
-    """Whether the second look's pose replaces the first: it found one, from more inliers."""
+def better(first: PnPResult, view: View, min_inliers: int) -> bool:
+    """Whether the second look's pose replaces the first: it found one, from at least `min_inliers`
+    inliers and more than the first had."""
     if view.pnp is None or not view.pnp.ok:
         return False
-    return int(view.pnp.inliers.sum()) > int(np.count_nonzero(first.inliers))
+    n = int(view.pnp.inliers.sum())
+    return n >= min_inliers and n > int(np.count_nonzero(first.inliers))
 
 
 def refined_fields(view: View, cam: PinholeCamera, cfg: LocalizeConfig, gravity_cam: np.ndarray | None) -> dict:
