@@ -19,7 +19,8 @@ ROW_FIELDS = ("experiment", "condition", "query", "matcher", "status", "error_m"
               "query_sun_el_deg", "query_sun_az_deg", "query_sun_paper_az_deg", "query_lmst", "map",
               "map_sun_el_deg", "map_sun_az_deg", "map_sun_paper_az_deg", "reason", "weights", "relight_cache",
               *(f"ev_{k}" for k in EVIDENCE_KEYS), "position_sigma_m", "pose_error_m", "pose_error_xy_m",
-              "pose_error_z_m", "pose_rotation_error_deg")
+              "pose_error_z_m", "pose_rotation_error_deg", "second_look_used", "second_look_inliers",
+              "first_pose_error_m")
 
 
 def row_key(row: dict) -> tuple[str, int, str]:
