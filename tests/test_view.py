@@ -87,9 +87,13 @@ def test_a_pose_the_second_look_cannot_find_again_is_refused(scene, monkeypatch)
     from mbl.localize.view import View
 
     loc = sys.modules["mbl.localize"]
-    monkeypatch.setattr(loc, "second_look", lambda *a, **k: View(None, 40, 3, np.zeros((0, 3)), np.zeros((0, 2))))
+    monkeypatch.setattr(loc, "second_look", lambda *a, **k: View(None, 400, 3, np.zeros((0, 3)), np.zeros((0, 2))))
     r = localize(scene.query, scene.map, dtm=scene.dtm, matcher="sift")
     assert r["status"] == "failed" and "center_world" not in r
-    assert r["reason"].startswith("the second look disagrees: of 40 matches") and "3 lie near" in r["reason"]
+    assert r["reason"].startswith("the second look disagrees: of 400 matches") and "3 lie near" in r["reason"]
     assert np.linalg.norm(np.array(r["candidate_center_world"]) - scene.C) < 2.0
     assert r["second_look"]["used"] is False
+    # a view that barely matched says nothing: the first pass's verdict stands
+    monkeypatch.setattr(loc, "second_look", lambda *a, **k: View(None, 5, 3, np.zeros((0, 3)), np.zeros((0, 2))))
+    r = localize(scene.query, scene.map, dtm=scene.dtm, matcher="sift")
+    assert r["status"] == "ok" and r["second_look"]["used"] is False

@@ -155,7 +155,7 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
                            free_pose)
         times["second_look"] = time.perf_counter() - t
         fields["second_look"] = {**look.to_dict(sol.pnp.center_world), "used": better(sol.pnp, look, cfg.view_min_inliers)}
-        contradicted = disagreement(look)
+        contradicted = disagreement(look, cfg.view_min_inliers)
         if fields["second_look"]["used"]:
             sol = replace(sol, pnp=look.pnp)
             fields.update(refined_fields(look, cam, cfg, sol.gravity_cam))

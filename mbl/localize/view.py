@@ -8,8 +8,8 @@ its relit area) sampled there: a view of the map in the query's own geometry, fr
 The same matcher on that one pair finds its matches near where they should be, far more of them, and
 PnP on those gives the pose again. Matches farther than `view_radius_px` from where the pose puts them
 are dropped: a pose 15 m or more off then finds nothing to agree with it (measured: docs/results.md),
-so the second look cannot confirm a wrong place, only refine a near one; and a pose it finds no pose
-to agree with is refused (`disagreement`).
+so the second look cannot confirm a wrong place, only refine a near one; and a pose whose view matched
+well but gives no pose is refused (`disagreement`).
 """
 
 from __future__ import annotations
@@ -106,10 +106,12 @@ def second_look(pnp: PnPResult, ground_z: float, m: Matcher, map_path, relit: np
     return View(refined, len(mt), len(uv), pts, uv)
 
 
-def disagreement(view: View) -> str | None:
-    """Why the second look contradicts the pose it was made from (None: it does not): the map seen from a
-    right pose gives a pose again (every one of 103 right benchmark poses did; docs/results.md)."""
-    if view.pnp is not None and view.pnp.ok:
+def disagreement(view: View, min_inliers: int) -> str | None:
+    """Why the second look contradicts the pose it was made from (None: it does not). It does when the
+    view matched the query well (at least twice `min_inliers` matches) and yet gives no pose: a pose
+    9-59 m off drew 144-785 matches with 0-22 near where it puts them (docs/results.md). A view that
+    barely matched (a relit map DISK+LightGlue finds 5 matches in, from a right pose) says nothing."""
+    if (view.pnp is not None and view.pnp.ok) or view.num_matches < 2 * min_inliers:
         return None
     return (f"the second look disagrees: of {view.num_matches} matches with the map seen from the pose, "
             f"{view.num_near} lie near where it puts them, and they give no pose")
