@@ -79,7 +79,8 @@ class LineProgress:
         now = time.monotonic()
         elapsed = now - t["start"]
         done, total = t["completed"], t["total"]
-        parts = [f"{t['description']}: {done:g}" + ("" if total is None else f"/{total:g} ({100 * done / max(total, 1e-9):.0f}%)"),
+        parts = [f"{t['description']}: {_num(done)}" + ("" if total is None else
+                                                         f"/{_num(total)} ({100 * done / max(total, 1e-9):.0f}%)"),
                  f"{_hms(elapsed)} elapsed"]
         rate = (done - t["start_done"]) / elapsed if elapsed > 0 else 0.0
         if total is not None and rate > 0 and done < total:
@@ -87,6 +88,11 @@ class LineProgress:
         parts += [f"{name} {t[name]}" for name in self.fields if name in t]
         print(", ".join(parts), file=sys.stderr, flush=True)
         t.update(last=now, printed=True, final=finished)
+
+
+def _num(v: float) -> str:
+    """A count as a whole number (4194304, not 4.1943e+06), a fraction with 3 digits."""
+    return f"{int(v)}" if float(v).is_integer() else f"{v:.3g}"
 
 
 def _hms(seconds: float) -> str:
