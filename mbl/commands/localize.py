@@ -21,8 +21,8 @@ def register(app: typer.Typer) -> None:
 
     default = default_matcher()
     default_note = (f"{default}: the cheapest matcher that is right at the map's own sun; once the sun has moved "
-                    f"use {MOVED_SUN_MATCHER} with --relight, which leads every moved-sun benchmark at 4-5x the "
-                    "time (docs/results.md)")
+                    f"use {MOVED_SUN_MATCHER} with --relight, which leads the moved-sun benchmarks at several "
+                    "times the time (docs/results.md)")
 
     @app.command("localize")
     @user_errors(interrupted="interrupted; nothing was written (a --cache keeps the map features made so far)")

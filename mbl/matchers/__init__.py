@@ -53,18 +53,17 @@ def shipped_weights() -> list[Path]:
     return sorted(p for root in roots if root.is_dir() for p in root.glob("*.pt"))
 
 
-# SIFT stays the default (issue 12, docs/results.md, session 11): at the map's own sun every matcher
-# localizes (Geo-LoFTR relit 8 of 8 within 1 m) and SIFT is the cheapest. Once the sun has moved 90-270 deg
-# (site 100, 40 queries), the shipped Geo-LoFTR relit gets 13 within 1 m without the IMU and 26 with it
-# (--tilt-prior), DISK+LightGlue relit 21 and 27: DISK+LightGlue with --relight stays the moved-sun advice,
-# at several times SIFT's cost. Switch this to "geoloftr" when weights that win ship.
+# SIFT stays the default (issue 12, docs/results.md, session 12): at the map's own sun every matcher
+# localizes (Geo-LoFTR relit 8 of 8 within 1 m) and SIFT is the cheapest.
 DEFAULT_MATCHER = "sift"
 
 
-# What the numbers recommend once the sun has moved (with --relight): DISK+LightGlue on the relit map leads
-# every sun-az, sun-el and martian-day condition (docs/results.md), at about 4-5x SIFT's time per query.
-# `fly` uses it by default: a flight's map is nearly always imaged at another time of day.
-MOVED_SUN_MATCHER = "disk-lg"
+# What the numbers recommend once the sun has moved (with --relight). With the second look (session 12),
+# Geo-LoFTR relit leads at sun-az offsets 90-270: site 100, 40 queries within 1 m, 32 without the IMU and
+# 39 with it (DISK+LightGlue relit 26 and 29); site 102, 34 and 36. It also takes about a third of
+# DISK+LightGlue's time per query. `fly` uses it by default: a flight's map is nearly always imaged at
+# another time of day.
+MOVED_SUN_MATCHER = "geoloftr"
 
 
 def default_matcher() -> str:
