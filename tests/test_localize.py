@@ -244,7 +244,7 @@ def test_a_failure_under_a_moved_sun_suggests_relighting(scene, tmp_path, query_
     assert "failed:" in res.output
     if hinted:
         assert "hint: the map's sun (EL 40, AZ 270) and the flight's (EL 10, AZ 90)" in res.output
-        assert "--relight --matcher geoloftr" in res.output and "--tilt-prior" in res.output
+        assert "--relight --matcher loftr" in res.output and "--tilt-prior" in res.output
     else:
         assert "hint" not in res.output
 

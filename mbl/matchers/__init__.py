@@ -59,11 +59,12 @@ DEFAULT_MATCHER = "sift"
 
 
 # What the numbers recommend once the sun has moved (with --relight). With the second look (session 12),
-# Geo-LoFTR relit leads at sun-az offsets 90-270: site 100, 40 queries within 1 m, 32 without the IMU and
-# 39 with it (DISK+LightGlue relit 26 and 29); site 102, 34 and 36. It also takes about a quarter of
-# DISK+LightGlue's time per query (median 13.8 s against 53.8 s, the two benchmarks side by side). `fly` uses it by default: a flight's map is nearly always imaged at
+# the learned pair relit leads at sun-az offsets 90-270, 40 queries within 1 m without the IMU: the LoFTR
+# twin 38 on site 100 and 38 on site 102, Geo-LoFTR 32 and 34, DISK+LightGlue 26 (site 100). Geo-LoFTR took
+# about a quarter of DISK+LightGlue's time per query (median 13.8 s against 53.8 s, side by side), and the
+# twin has no depth branch to run. `fly` uses it by default: a flight's map is nearly always imaged at
 # another time of day.
-MOVED_SUN_MATCHER = "geoloftr"
+MOVED_SUN_MATCHER = "loftr"
 
 
 def default_matcher() -> str:
