@@ -7,9 +7,10 @@ With a pose in hand, every pixel of the prepared query can be cast onto the elev
 its relit area) sampled there: a view of the map in the query's own geometry, framed as the query is.
 The same matcher on that one pair finds its matches near where they should be, far more of them, and
 PnP on those gives the pose again. Matches farther than `view_radius_px` from where the pose puts them
-are dropped: a pose 15 m or more off then finds nothing to agree with it (measured: docs/results.md),
-so the second look cannot confirm a wrong place, only refine a near one; and a pose whose view matched
-well but gives no pose is refused (`disagreement`).
+are dropped, so a wrong place finds little to agree with it: from 44 starts 9-59 m off, the second look
+found no pose in 37, corrections in 4 and wrong poses from at most 13 inliers in 3, under the
+`view_min_inliers` a pose needs to replace the first (docs/results.md). A pose whose view matched well
+but gives no pose is refused (`disagreement`).
 """
 
 from __future__ import annotations
