@@ -46,6 +46,8 @@ def fill_speckles(a: np.ndarray, max_cells: int) -> np.ndarray:
         s = ndimage.convolve(out * known, kernel, mode="constant")
         c = ndimage.convolve(known, kernel, mode="constant")
         ready = todo & (c > 0)
+        if not ready.any():  # holes with no finite cell anywhere around them (an all-NaN raster): they stay
+            break
         out[ready] = s[ready] / c[ready]
         known[ready] = 1.0
         todo &= ~ready

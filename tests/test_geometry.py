@@ -170,3 +170,11 @@ def test_pnp_reports_why_it_failed():
     noise = rng.uniform([0, 0], [cam.width, cam.height], (200, 2))
     res = solve_pnp(pts[rng.integers(0, 8, 200)] + rng.normal(0, 20, (200, 3)), noise, cam)
     assert not res.ok and res.reason
+
+
+def test_speckle_fill_of_a_raster_without_any_elevation_leaves_it_empty():
+    """A DTM window that is all no-data (a few posts under a small search area): nothing to fill from,
+    so it stays NaN, and the fill returns."""
+    from martian_cli.filters import fill_speckles
+
+    assert np.isnan(fill_speckles(np.full((2, 2), np.nan, np.float32), 4)).all()
