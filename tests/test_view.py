@@ -11,7 +11,6 @@ import pytest
 from martian_cli.geotiff import read_grid
 from mbl.geometry import PnPResult, open_elevation
 from mbl.localize import LocalizeConfig, localize
-from mbl.localize.pose import free_pose
 from mbl.localize.query import prepare
 from mbl.localize.view import better, second_look
 from mbl.localize.windows import map_intensity
@@ -37,7 +36,7 @@ def looker(scene):
                          inliers=np.ones(20, bool))
         c = LocalizeConfig(**{**cfg.__dict__, **kw})
         return second_look(pose, ground, m, scene.map, None, box, grid, elevation, map_intensity(scene.map), query,
-                           scene.cam, c, None, free_pose)
+                           scene.cam, c, None)
     return look
 
 

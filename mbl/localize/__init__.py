@@ -45,7 +45,7 @@ from .inputs import (
     resolve_map_sun,  # mbl.fly.flight imports it from here
 )
 from .picture import draw_matches
-from .pose import free_pose, pose_fields, solve_pose, verdict
+from .pose import pose_fields, solve_pose, verdict
 from .query import prepare, query_problem
 from .view import better, disagreement, refined_fields, second_look
 from .windows import map_intensity, map_reader, match_windows, no_match_reason, open_cache, relit_area, window_counts
@@ -129,7 +129,8 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
         record["relight"]["cache"] = "off" if wc.store is None else "hit" if hit else "miss"
         times["relight"] = time.perf_counter() - t
 
-    read_map = map_reader(inputs.map_path, relit, box)
+    intensity = map_intensity(inputs.map_path)  # one scale for every window and the second look's view
+    read_map = map_reader(inputs.map_path, relit, box, intensity)
 
     # -- map windows: read, skip, encode (or take from the cache), match
     found, counts = match_windows(m, read_map, grid, windows, elevation, cfg, prepared, cam, wc, times, progress)
@@ -151,8 +152,7 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
     if cfg.view_radius_px > 0 and sol.pnp.ok:
         t = time.perf_counter()
         look = second_look(sol.pnp, float(np.median(sol.pts[sol.inliers][:, 2])), m, inputs.map_path, relit, box,
-                           grid, elevation, map_intensity(inputs.map_path), prepared, cam, cfg, sol.gravity_cam,
-                           free_pose)
+                           grid, elevation, intensity, prepared, cam, cfg, sol.gravity_cam)
         times["second_look"] = time.perf_counter() - t
         fields["second_look"] = {**look.to_dict(sol.pnp.center_world), "used": better(sol.pnp, look, cfg.view_min_inliers)}
         contradicted = disagreement(look, cfg.view_min_inliers)

@@ -31,6 +31,7 @@ from ..gravity_pnp import solve_pnp_gravity
 from ..matchers import Matcher
 from ..search import PixelBox
 from .config import LocalizeConfig
+from .pose import free_pose
 from .query import PreparedQuery
 
 CAST_STEP_PX = 2  # rays cast every this many prepared pixels; the lookups between are bilinear
@@ -58,9 +59,9 @@ class View:
 
 def second_look(pnp: PnPResult, ground_z: float, m: Matcher, map_path, relit: np.ndarray | None, box: PixelBox,
                 grid: Grid, elevation: Elevation, intensity, query: PreparedQuery, cam: PinholeCamera,
-                cfg: LocalizeConfig, gravity_cam: np.ndarray | None, solve_free) -> View:
-    """Match the query against the map seen from `pnp` and solve again (`solve_free`: the first pass's
-    six-DoF solver; with `gravity_cam` the attitude-aided one). `ground_z`: the height of the ground the
+                cfg: LocalizeConfig, gravity_cam: np.ndarray | None) -> View:
+    """Match the query against the map seen from `pnp` and solve again, as the first pass solved
+    (`pose.free_pose`; with `gravity_cam` the attitude-aided solver). `ground_z`: the height of the ground the
     first pose sees (its inliers' median); `intensity`: the map's (bits, white) as `to_uint8` takes them;
     `relit`: the relit pixels of `box`, or None to read the map."""
     h, w = query.image.shape[:2]
@@ -100,7 +101,7 @@ def second_look(pnp: PnPResult, ground_z: float, m: Matcher, map_path, relit: np
     if len(uv) < cfg.min_inliers:
         return View(None, len(mt), int(ok.sum()), pts, uv)
     if gravity_cam is None:
-        refined = solve_free(pts, uv, cam, cfg)
+        refined = free_pose(pts, uv, cam, cfg)
     else:
         refined = solve_pnp_gravity(pts, uv, cam, gravity_cam, cfg.tilt_prior_sigma_deg, cfg.ransac_iterations,
                                     cfg.ransac_reproj_px, cfg.min_inliers)

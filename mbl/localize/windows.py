@@ -78,11 +78,11 @@ def relit_area(map_path: Path, grid: Grid, box: PixelBox, elevation: Elevation, 
     return relit, False
 
 
-def map_reader(map_path: Path, relit: np.ndarray | None = None, box: PixelBox | None = None):
-    """window -> its map pixels as uint8 (one intensity scale for the whole map: its declared bit depth,
-    else the one its values fill; a float map's white from its largest value), read from the GeoTIFF, or
-    cut from `relit` (the map's pixels in `box`)."""
-    bits, white = map_intensity(map_path)
+def map_reader(map_path: Path, relit: np.ndarray | None = None, box: PixelBox | None = None,
+               intensity: tuple[int, float | None] | None = None):
+    """window -> its map pixels as uint8 (one intensity scale for the whole map, `intensity`, default
+    `map_intensity(map_path)`), read from the GeoTIFF, or cut from `relit` (the map's pixels in `box`)."""
+    bits, white = map_intensity(map_path) if intensity is None else intensity
     if relit is None:
         return lambda w: to_uint8(read_geotiff(map_path, w.box.origin_size()).data, bits, white)
     return lambda w: to_uint8(relit[w.row0 - box.r0:w.row0 - box.r0 + w.height, w.col0 - box.c0:w.col0 - box.c0 + w.width],
