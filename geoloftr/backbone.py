@@ -11,6 +11,10 @@
 - `aliked-relief` (Geo-LoFTR's depth branch only): the same pretrained blocks, frozen, on a shaded relief
   of the depth (`shaded_relief`), so the depth branch starts with features a trained image network
   makes of shape, instead of learning them from nothing behind a closed gate (docs/models.md).
+- `aliked-sunlit` (Geo-LoFTR's depth branch only): the same, on the relief shaded by the query's sun
+  (`sunlit_relief`), grey as the query is: the DTM drawn as the flight's camera would see its shape, so
+  the depth features are comparable with the query's from the first step, where the map's own shading
+  (its shadows at a low sun) says nothing.
 
 Cell centres: LoFTR's convention puts coarse cell j on pixel 8j and fine cell i on pixel 2i (centred
 stride-2 convolutions). ALIKED downsamples by average pooling, which puts its 1/2 cell i on pixel
@@ -20,12 +24,12 @@ the supervision, the fine windows and the returned keypoints mean the same pixel
 
 from __future__ import annotations
 
-import math
-
 import torch
 import torch.nn.functional as F
 from kornia.feature.loftr.backbone import ResNetFPN_8_2
 from torch import Tensor, nn
+
+from martian_cli.errors import UserError
 
 from .config import ModelConfig
 from .pretrained import load_pretrained
@@ -37,6 +41,9 @@ ALIKED_FINE_OFFSET_PX, ALIKED_COARSE_OFFSET_PX = 0.5, 3.5
 # takes RGB, so each channel is lit from another side and every slope shows in one of them.
 RELIEF_LIGHT_AZ_DEG, RELIEF_LIGHT_EL_DEG = (0.0, 120.0, 240.0), 45.0
 RELIEF_TYPICAL_SLOPE = 0.5  # a window's RMS gradient is drawn as this slope (about 27 deg)
+# The sun-lit relief draws it at the slope a product DTM has: RMS 0.16-0.24 over 160 m tiles of the
+# training sites' 1 m DTMs (median 0.18), so a low sun shades it as it shades the ground
+SUNLIT_TYPICAL_SLOPE = 0.18
 
 
 def _shift_back(feat: Tensor, offset_cells: float) -> Tensor:
@@ -59,11 +66,17 @@ def _head(c_in: int, c_out: int) -> nn.Sequential:
     )
 
 
-def shaded_relief(depth: Tensor) -> Tensor:
-    """[B, 1, H, W] depth normalised as I_C (0 where invalid) -> [B, 3, H, W] relief in 0..1, one light per
-    channel. The ground's slopes are rescaled per window (its RMS gradient drawn as RELIEF_TYPICAL_SLOPE),
-    because I_C's normalisation by the window's largest depth leaves their scale arbitrary; invalid pixels
-    are 0 and do not bend their neighbours (filled with the window's mean before differencing)."""
+def shaded_relief(depth: Tensor, lights_deg: Tensor | None = None,
+                  typical_slope: float = RELIEF_TYPICAL_SLOPE) -> Tensor:
+    """[B, 1, H, W] depth normalised as I_C (0 where invalid) -> [B, L, H, W] Lambert shading in 0..1, one
+    light per channel: `lights_deg` [B, L, 2] (elevation, azimuth clockwise from the window's up, i.e.
+    compass on a north-up window), default the three RELIEF lights. The ground's slopes are rescaled per
+    window (its RMS gradient drawn as `typical_slope`), because I_C's normalisation by the window's
+    largest depth leaves their scale arbitrary; invalid pixels are 0 and do not bend their neighbours
+    (filled with the window's mean before differencing)."""
+    if lights_deg is None:
+        fixed = [(RELIEF_LIGHT_EL_DEG, az) for az in RELIEF_LIGHT_AZ_DEG]
+        lights_deg = torch.tensor(fixed, dtype=depth.dtype, device=depth.device).expand(depth.shape[0], -1, -1)
     valid = depth > 0
     count = valid.sum(dim=(2, 3), keepdim=True).clamp(min=1)
     mean = (depth * valid).sum(dim=(2, 3), keepdim=True) / count
@@ -72,16 +85,20 @@ def shaded_relief(depth: Tensor) -> Tensor:
     gx = (padded[..., 1:-1, 2:] - padded[..., 1:-1, :-2]) / 2
     gy = (padded[..., 2:, 1:-1] - padded[..., :-2, 1:-1]) / 2
     rms = torch.sqrt(((gx**2 + gy**2) * valid).sum(dim=(2, 3), keepdim=True) / count)
-    scale = RELIEF_TYPICAL_SLOPE / rms.clamp(min=1e-6)
+    scale = typical_slope / rms.clamp(min=1e-6)
     gx, gy = gx * scale, gy * scale
     norm = torch.sqrt(gx**2 + gy**2 + 1)
-    el = math.radians(RELIEF_LIGHT_EL_DEG)
-    shades = []
-    for az in map(math.radians, RELIEF_LIGHT_AZ_DEG):
-        # light towards (x right, y down, z up); the surface normal is (-gx, -gy, 1) / norm
-        lx, ly, lz = math.cos(el) * math.sin(az), -math.cos(el) * math.cos(az), math.sin(el)
-        shades.append(((-gx * lx - gy * ly + lz) / norm).clamp(0, 1))
-    return torch.cat(shades, dim=1) * valid
+    el, az = torch.deg2rad(lights_deg[..., 0]), torch.deg2rad(lights_deg[..., 1])  # [B, L]
+    # light towards (x right, y down, z up); the surface normal is (-gx, -gy, 1) / norm
+    lx, ly, lz = (v.to(depth.dtype)[..., None, None] for v in
+                  (torch.cos(el) * torch.sin(az), -torch.cos(el) * torch.cos(az), torch.sin(el)))
+    return ((-gx * lx - gy * ly + lz) / norm).clamp(0, 1) * valid
+
+
+def sunlit_relief(depth: Tensor, sun_deg: Tensor) -> Tensor:
+    """[B, 1, H, W] I_C and the query's sun [B, 2] (elevation, compass azimuth, degrees) -> [B, 1, H, W]
+    the relief as that sun shades it (at a product DTM's typical slope), grey like the query."""
+    return shaded_relief(depth, sun_deg[:, None, :], SUNLIT_TYPICAL_SLOPE)
 
 
 class AlikedBackbone(nn.Module):
@@ -127,20 +144,27 @@ class AlikedBackbone(nn.Module):
 
 
 class ReliefBackbone(nn.Module):
-    """Geo-LoFTR's `aliked-relief` depth branch: frozen pretrained ALIKED blocks on `shaded_relief(depth)`,
-    with trained heads to the model's widths."""
+    """Geo-LoFTR's pretrained depth branches: frozen ALIKED blocks on a shading of the depth, with trained
+    heads to the model's widths: `aliked-relief` on `shaded_relief(depth)`, `aliked-sunlit` on
+    `sunlit_relief(depth, sun)` (the query's sun, which it then needs)."""
 
     def __init__(self, config: ModelConfig, pretrained: bool = True):
         super().__init__()
+        self.needs_sun = config.needs_sun
         self.aliked = AlikedBackbone(config, pretrained, frozen=True)
 
-    def forward(self, depth: Tensor) -> tuple[Tensor, Tensor]:
-        return self.aliked(shaded_relief(depth))
+    def forward(self, depth: Tensor, sun: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        if not self.needs_sun:
+            return self.aliked(shaded_relief(depth))
+        if sun is None:
+            raise UserError("this Geo-LoFTR shades its depth by the query's sun; give the query's sun "
+                            "(localize --relight --query-sun EL,AZ)")
+        return self.aliked(sunlit_relief(depth, sun.to(depth.dtype)))
 
 
 def depth_backbone(config: ModelConfig, pretrained: bool = True) -> nn.Module:
     """Geo-LoFTR's depth branch `config.depth_backbone` names."""
-    if config.depth_backbone == "aliked-relief":
+    if config.depth_backbone in ("aliked-relief", "aliked-sunlit"):
         return ReliefBackbone(config, pretrained)
     return ResNetFPN_8_2(config.kornia_dict()["resnetfpn"])
 

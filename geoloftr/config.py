@@ -31,7 +31,7 @@ from dataclasses import dataclass
 from martian_cli.errors import UserError
 
 BACKBONES = ("resnet", "aliked")
-DEPTH_BACKBONES = ("resnet", "aliked-relief")
+DEPTH_BACKBONES = ("resnet", "aliked-relief", "aliked-sunlit")
 
 
 @dataclass(frozen=True)
@@ -45,7 +45,8 @@ class ModelConfig:
     backbone_train: str = "frozen"
     # Geo-LoFTR's depth branch: "resnet" (the paper's: a ResNet-FPN of the sizes below, from scratch) or
     # "aliked-relief" (ALIKED-n16's pretrained blocks, frozen, on a shaded relief of the depth; a depth
-    # branch that starts with features instead of learning them: geoloftr.backbone.ReliefBackbone).
+    # branch that starts with features instead of learning them: geoloftr.backbone.ReliefBackbone), or
+    # "aliked-sunlit" (the same on the relief shaded by the query's sun, which the model then needs).
     depth_backbone: str = "resnet"
     # ResNet-FPN backbone (1/8 coarse, 1/2 fine); the depth branch of Geo-LoFTR is a second copy.
     initial_dim: int = 128
@@ -98,6 +99,11 @@ class ModelConfig:
             raise UserError(f"config {self.name!r}: fine_window {self.fine_window} must be odd")
         if not self.fine_sharpness > 0:
             raise UserError(f"config {self.name!r}: fine_sharpness {self.fine_sharpness} must be > 0")
+
+    @property
+    def needs_sun(self) -> bool:
+        """Whether the map side needs the query's sun (Geo-LoFTR's `aliked-sunlit` depth branch)."""
+        return self.depth_backbone == "aliked-sunlit"
 
     def as_dict(self) -> dict:
         """Plain types only, for checkpoints loaded with torch.load(weights_only=True)."""
@@ -174,6 +180,8 @@ CONFIGS["aliked"] = dataclasses.replace(CONFIGS["compact"], name="aliked", backb
 CONFIGS["aliked-tuned"] = dataclasses.replace(CONFIGS["aliked"], name="aliked-tuned", backbone_train="all")
 # `aliked-tuned` whose depth branch is pretrained too: ALIKED's blocks (frozen) on a shaded relief of I_C.
 CONFIGS["aliked-relief"] = dataclasses.replace(CONFIGS["aliked-tuned"], name="aliked-relief", depth_backbone="aliked-relief")
+# The same with the relief shaded by the query's sun: a depth input the query side can be compared with.
+CONFIGS["aliked-sunlit"] = dataclasses.replace(CONFIGS["aliked-tuned"], name="aliked-sunlit", depth_backbone="aliked-sunlit")
 
 
 def get_config(name: str, **overrides) -> ModelConfig:

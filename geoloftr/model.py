@@ -147,8 +147,8 @@ class LoFTR(nn.Module):
         return self._encode(image, mask, "query image")
 
     def encode_map(self, image: Tensor, depth: Tensor | None = None, mask: Tensor | None = None,
-                   depth_only: Tensor | None = None) -> dict[str, Tensor]:
-        """Map side, same layout as `encode_query` (LoFTR ignores `depth` and `depth_only`)."""
+                   depth_only: Tensor | None = None, sun: Tensor | None = None) -> dict[str, Tensor]:
+        """Map side, same layout as `encode_query` (LoFTR ignores `depth`, `depth_only` and `sun`)."""
         return self._encode(image, mask, "map image")
 
     # -- joint stage ----------------------------------------------------------------------------
@@ -217,9 +217,11 @@ class LoFTR(nn.Module):
         }
 
     def forward(self, batch: dict) -> dict:
-        """batch: image0 (query), image1 (map window), depth1 (Geo-LoFTR), optional mask0, mask1, spv_*."""
+        """batch: image0 (query), image1 (map window), depth1 (Geo-LoFTR), optional mask0, mask1, spv_*, and
+        sun0 [B, 2] (the query's sun, elevation and compass azimuth in degrees) for a sun-lit depth branch."""
         query = self.encode_query(batch["image0"], batch.get("mask0"))
-        window = self.encode_map(batch["image1"], batch.get("depth1"), batch.get("mask1"), batch.get("depth_only1"))
+        window = self.encode_map(batch["image1"], batch.get("depth1"), batch.get("mask1"), batch.get("depth_only1"),
+                                 batch.get("sun0"))
         return self.match(query, window, batch)
 
 
@@ -235,16 +237,18 @@ class GeoLoFTR(LoFTR):
         self.geo_merger_fine = GeoMerger(config.fine_d, config.fine_nhead, config.merger_residual)
 
     def encode_map(self, image: Tensor, depth: Tensor | None = None, mask: Tensor | None = None,
-                   depth_only: Tensor | None = None) -> dict[str, Tensor]:
+                   depth_only: Tensor | None = None, sun: Tensor | None = None) -> dict[str, Tensor]:
         """Map side: both backbones, coarse merger on position-encoded features, fine merger on 1/2 features;
-        windows flagged in `depth_only` [B] (training, image blanked) pass the mergers ungated."""
+        windows flagged in `depth_only` [B] (training, image blanked) pass the mergers ungated; `sun` [B, 2]
+        the query's sun, for a depth branch that shades the depth by it (`config.needs_sun`)."""
         mask, mask_c = self._side(image, mask, "map image")
         if depth is None:
             raise UserError("Geo-LoFTR needs the map window's depth (normalised by its maximum) beside the map image")
         if depth.shape != image.shape:
             raise UserError(f"map depth has shape {tuple(depth.shape)}, expected the map image's {tuple(image.shape)}")
         feat_c, feat_f = self.backbone(image)
-        dep_c, dep_f = self.backbone_depth(torch.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0))
+        depth = torch.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0)
+        dep_c, dep_f = self.backbone_depth(depth, sun) if self.config.needs_sun else self.backbone_depth(depth)
         mask_f = None if mask is None else mask[:, ::STRIDE_F, ::STRIDE_F].flatten(1)
         coarse = self.geo_merger_coarse(
             _tokens(self.pos_encoding(feat_c)),

@@ -37,7 +37,8 @@ class TripletDataset(torch.utils.data.Dataset):
 
     image0, image1: (1, H, W) float32 in [0, 1]; depth1: (1, H, W) float32 I_C with DTM holes as 0;
     the ground-truth geometry of `geoloftr.warp` (depth0, K0, R_world_from_cam0, center0,
-    truth_depth1, res1) as float32 tensors; `index`: the triplet's index in the folder.
+    truth_depth1, res1) as float32 tensors; sun0: (2,) the query's sun (elevation, compass azimuth, deg);
+    `index`: the triplet's index in the folder.
     split: 'train', 'val' (held-out queries) or 'all'; depth_input: see `depth_input_of`.
     """
 
@@ -98,6 +99,7 @@ class TripletDataset(torch.utils.data.Dataset):
         }
         for n in warp.GEOMETRY_KEYS:
             out[n] = torch.from_numpy(np.asarray(a[n], dtype=np.float32))
+        out["sun0"] = torch.tensor(self.entries[i]["query_sun"], dtype=torch.float32)
         out["index"] = torch.tensor(self.entries[i]["index"])
         return out
 

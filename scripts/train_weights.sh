@@ -4,7 +4,8 @@
 #   sites | renders | triplets | train | ship | all (default: all, in that order); relit: the relit pair, tuned: it
 #   continued with the ALIKED blocks trained, oracle: the tuned Geo-LoFTR with true-surface depth, ungated: it
 #   continued with depth-only windows past the gates, relief: a Geo-LoFTR from the tuned LoFTR whose depth
-#   branch is pretrained (docs/models.md)
+#   branch is pretrained (docs/models.md), sunlit: the same with the DTM shaded by the query's sun, beside its
+#   LoFTR twin continued the same way
 # Override from the environment: OUT (work folder), JOBS (parallel shards, default 2), STEPS (stage 3).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -117,6 +118,18 @@ if [ "$STAGE" = relief ]; then  # Geo-LoFTR from the tuned LoFTR with a pretrain
   OUT_T=$OUT/triplets-relit train geoloftr aliked-relief "$R/geoloftr-relief" --init "$R/loftr-tuned/best.pt" \
     --steps "$STEPS" --lr 1e-4 --backbone-lr-scale 0.3 --geo-lr-scale 10 --gate-lr 0.01 --warmup 10 \
     --map-image-dropout 0.5 --ungated-dropout --val-every 50 --ckpt-every 25
+fi
+if [ "$STAGE" = sunlit ]; then  # Geo-LoFTR from the tuned relit LoFTR whose depth branch sees the DTM shaded by
+  # the query's sun (config aliked-sunlit: what the query shows of the shape), half its windows by depth alone past
+  # the gates; beside it the LoFTR twin, the same start, data, schedule and seed (session 13, docs/models.md).
+  # The start: the tuned run's best checkpoint, else the shipped relit LoFTR (the same weights, model only)
+  init=$R/loftr-tuned/best.pt; [ -f "$init" ] || init=geoloftr/weights/loftr_aliked_relit.pt
+  OUT_T=$OUT/triplets-relit train geoloftr aliked-sunlit "$R/geoloftr-sunlit" --init "$init" --steps "$STEPS" \
+    --lr 1e-4 --backbone-lr-scale 0.3 --geo-lr-scale 10 --gate-lr 0.01 --warmup 10 --map-image-dropout 0.5 \
+    --ungated-dropout --val-every 50 --ckpt-every 25 &
+  OUT_T=$OUT/triplets-relit train loftr aliked-tuned "$R/loftr-sunlit-twin" --init "$init" --steps "$STEPS" \
+    --lr 1e-4 --backbone-lr-scale 0.3 --warmup 10 --val-every 50 --ckpt-every 25 &
+  wait
 fi
 if want ship; then  # model only: the stage-2 pair at its step 300 (stage 3 did not beat it: docs/models.md), and
   # for map windows relit to the query's sun the tuned pair at its best validation (step 200 of both; after

@@ -2,16 +2,20 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
 from geoloftr.backbone import (
     ALIKED_COARSE_OFFSET_PX,
     ALIKED_FINE_OFFSET_PX,
+    SUNLIT_TYPICAL_SLOPE,
     AlikedBackbone,
     ReliefBackbone,
     _shift_back,
     shaded_relief,
+    sunlit_relief,
 )
 from geoloftr.checkpoints import load_model, save_checkpoint
 from geoloftr.config import get_config
@@ -146,6 +150,43 @@ def test_relief_depth_branch_is_pretrained_frozen_and_round_trips(tmp_path):
     assert again.config.depth_backbone == "aliked-relief"
     with torch.no_grad():
         torch.testing.assert_close(again.backbone_depth(d)[0], geo.backbone_depth(d)[0])
+
+
+def test_sunlit_relief_is_bright_where_the_ground_faces_the_sun():
+    """The relief lit by the query's sun: ground facing the sun bright, facing away dark (self-shadowed
+    at a low sun), one grey channel; compass azimuth on a north-up window (90 = the right)."""
+    right = _plane_depth(-0.05, 0.0)  # rises to the left: the ground faces the right (east)
+    east, west = torch.tensor([[10.0, 90.0]]), torch.tensor([[10.0, 270.0]])
+    lit, away = sunlit_relief(right, east), sunlit_relief(right, west)
+    assert lit.shape == (1, 1, 48, 64)
+    inner = (0, 0, slice(10, -10), slice(10, -10))
+    assert lit[inner].mean() > 0.3 and away[inner].max() == 0
+    # drawn at a product DTM's typical slope: facing a sun at EL 10 it is lit as at EL 10 + atan(0.18)
+    want = math.sin(math.radians(10.0) + math.atan(SUNLIT_TYPICAL_SLOPE))
+    assert lit[inner].mean().item() == pytest.approx(want, abs=5e-3)  # edges bend the RMS a little
+    overhead = sunlit_relief(right, torch.tensor([[90.0, 0.0]]))
+    assert overhead[inner].mean().item() == pytest.approx(math.cos(math.atan(SUNLIT_TYPICAL_SLOPE)), abs=5e-3)
+
+
+def test_sunlit_depth_branch_needs_the_sun_and_uses_it(tmp_path):
+    geo = build_model("geoloftr", get_config("aliked-sunlit")).eval()
+    assert geo.config.needs_sun and not get_config("aliked-relief").needs_sun
+    torch.manual_seed(0)
+    x, d = torch.rand(2, 1, 48, 64), 0.5 + 0.1 * torch.rand(2, 1, 48, 64)
+    with pytest.raises(UserError, match="query's sun"):
+        geo.encode_map(x, d)
+    geo.geo_merger_coarse.gate.data.fill_(1.0)  # open, so the depth branch shows in the map features
+    sun = torch.tensor([[20.0, 90.0], [20.0, 90.0]])
+    with torch.no_grad():
+        a = geo.encode_map(x, d, sun=sun)["coarse"]
+        b = geo.encode_map(x, d, sun=torch.tensor([[20.0, 270.0], [20.0, 270.0]]))["coarse"]
+        batch = {"image0": x, "image1": x, "depth1": d, "sun0": sun}
+        assert geo(batch)["conf_matrix"].shape[0] == 2  # the training forward takes the sun from sun0
+    assert not torch.allclose(a, b)
+    save_checkpoint(tmp_path / "g.pt", geo, "aliked-sunlit")
+    again = load_model(tmp_path / "g.pt", "geoloftr")
+    with torch.no_grad():
+        torch.testing.assert_close(again.encode_map(x, d, sun=sun)["coarse"], a)
 
 
 def test_unknown_depth_backbone_is_a_user_error():

@@ -1,7 +1,8 @@
 """Does a Geo-LoFTR checkpoint use its depth input? Held-out triplets matched four ways.
 
 Each pair is matched with its own map depth, with the depth of another window of the split (same size,
-other terrain) and with a flat DTM's (normalised depth 1 everywhere), and by its depth alone (the map
+other terrain) and with a flat DTM's (normalised depth 1 everywhere), for a depth branch shaded by the
+query's sun (`aliked-sunlit`) with that sun moved to the opposite azimuth, and by its depth alone (the map
 image blanked, the mergers passing their output ungated, as `train --ungated-dropout` trains it: what
 the depth branch has learned by itself); the renderer's geometry judges the matches, as `bench sun-val`
 does. A model that takes its geometry from the depth loses precision when the depth lies; one whose
@@ -32,9 +33,10 @@ def merger_shares(model, samples: list[dict]) -> dict:
 
     img = torch.stack([x["image1"] for x in samples])
     dep = torch.stack([x["depth1"] for x in samples])
+    sun = torch.stack([x["sun0"] for x in samples]) if model.config.needs_sun else None
     with torch.no_grad():
         feat_c, feat_f = model.backbone(img)
-        own, other = model.encode_map(img, dep), model.encode_map(img, dep.roll(1, 0))
+        own, other = model.encode_map(img, dep, sun=sun), model.encode_map(img, dep.roll(1, 0), sun=sun)
         raw = {"coarse": model.pos_encoding(feat_c), "fine": feat_f}
     return {k: {"merger_share": float((own[k] - raw[k]).norm() / raw[k].norm()),
                 "other_depth_change": float((other[k] - own[k]).norm() / own[k].norm())} for k in raw}
@@ -54,10 +56,10 @@ def ungated(model):
             m.gate = g
 
 
-def _precision(matcher, arrays: list[dict], depths: list) -> dict:
+def _precision(matcher, arrays: list[dict], depths: list, suns: list) -> dict:
     from .sunval import score_pair
 
-    s = [score_pair(matcher, a, d) for a, d in zip(arrays, depths, strict=True)]
+    s = [score_pair(matcher, a, d, sun) for a, d, sun in zip(arrays, depths, suns, strict=True)]
     with_gt = max(sum(x["with_gt"] for x in s), 1)
     return {"p1": sum(x["ok1"] for x in s) / with_gt, "p3": sum(x["ok3"] for x in s) / with_gt,
             "matches_per_pair": sum(x["matches"] for x in s) / len(s)}
@@ -79,17 +81,20 @@ def depth_use(checkpoint: Path, triplets: Path, split: str = "val", max_pairs: i
         raise UserError(f"{triplets}: the {split} split has {len(idx)} triplets; need at least 2 to swap depths")
     arrays = [ds.arrays(i) for i in idx]
     own = [depth_input_of(a, m.depth_input) for a in arrays]
+    suns = [ds.entries[i]["query_sun"] for i in idx]
     n = len(arrays)
     # the model's input only: the judge keeps each triplet's true geometry
-    variants = {"own depth": own, "another window's depth": [own[(j + 1) % n] for j in range(n)],
-                "flat DTM": [np.ones_like(d) for d in own]}
+    variants = {"own depth": (own, suns), "another window's depth": ([own[(j + 1) % n] for j in range(n)], suns),
+                "flat DTM": ([np.ones_like(d) for d in own], suns)}
+    if m.needs_sun:  # a depth branch shaded by the query's sun: the same depth lit from the other side
+        variants["sun opposite"] = (own, [(el, (az + 180.0) % 360.0) for el, az in suns])
     rows = {}
-    for name, depths in variants.items():
-        rows[name] = _precision(m, arrays, depths)
+    for name, (depths, lights) in variants.items():
+        rows[name] = _precision(m, arrays, depths, lights)
         print(name, rows[name], flush=True)
     blanked = [{**a, "image1": np.zeros_like(a["image1"])} for a in arrays]
     with ungated(m.model):
-        rows["depth alone"] = _precision(m, blanked, own)
+        rows["depth alone"] = _precision(m, blanked, own, suns)
     print("depth alone", rows["depth alone"], flush=True)
     shares = merger_shares(m.model, [ds[i] for i in idx[:16]])
     mergers = {"coarse": m.model.geo_merger_coarse, "fine": m.model.geo_merger_fine}

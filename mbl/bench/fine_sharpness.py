@@ -37,7 +37,7 @@ def precision_by_sharpness(checkpoint: Path, triplets: Path, split: str, ks: lis
     rows = []
     for k in ks:
         m.model.fine_matching.sharpness = k
-        scores = [score_pair(m, ds.arrays(i)) for i in idx]
+        scores = [score_pair(m, ds.arrays(i), query_sun=ds.entries[i]["query_sun"]) for i in idx]
         with_gt = max(sum(s["with_gt"] for s in scores), 1)
         rows.append({"k": k, "matches": sum(s["with_gt"] for s in scores),
                      "p1": sum(s["ok1"] for s in scores) / with_gt, "p3": sum(s["ok3"] for s in scores) / with_gt})

@@ -54,10 +54,11 @@ def _same_triplets(plain, relit, folder) -> None:
         raise UserError(f"{folder}: was not made with `make-triplets --relight`")
 
 
-def score_pair(matcher, arrays: dict, depth: np.ndarray | None = None) -> dict:
+def score_pair(matcher, arrays: dict, depth: np.ndarray | None = None, query_sun=None) -> dict:
     """Match one stored triplet (Geo-LoFTR given the depth its weights were trained on, or `depth`: an I_C
-    of the same size for the model only, the truth still judging); counts of matches, matches with a true
-    warp, right at 1 and 3 px."""
+    of the same size for the model only, the truth still judging; `query_sun`, the triplet's, for a
+    Geo-LoFTR that shades its depth by it); counts of matches, matches with a true warp, right at 1 and
+    3 px."""
     import torch
 
     from geoloftr.triplet_dataset import depth_input_of
@@ -65,6 +66,8 @@ def score_pair(matcher, arrays: dict, depth: np.ndarray | None = None) -> dict:
 
     if matcher.uses_depth and depth is None:
         depth = depth_input_of(arrays, matcher.depth_input)
+    if matcher.needs_sun:
+        matcher.set_query_sun(query_sun)
     t = time.perf_counter()
     m = matcher.match(arrays["image0"], arrays["image1"], depth)
     seconds = time.perf_counter() - t
@@ -131,7 +134,7 @@ def run_sun_val(triplets: str | os.PathLike, out: str | os.PathLike, matchers: d
                     m = todo[label]
                     rows.append({"matcher": label, "triplet": e["index"], "query": e["query"],
                                  "map": e["map"], "d_az_bin": d_az, "map_el": map_el,
-                                 "d_el": e["sun_offset"]["el"], **score_pair(m, arrays)})
+                                 "d_el": e["sun_offset"]["el"], **score_pair(m, arrays, query_sun=e["query_sun"])})
                     bar.advance(task)
     by_az = summarize(rows, lambda r: r["d_az_bin"])
     by_el = summarize(rows, lambda r: r["map_el"])

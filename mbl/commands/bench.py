@@ -102,7 +102,7 @@ def register(app: typer.Typer) -> None:
     def speed_cmd(
         configs: str = typer.Option("full", "--configs", help="Comma-separated model configs (full: the paper's "
                                     "sizes; compact: the CPU ResNet; aliked and aliked-tuned: the shipped plain and "
-                                    "relit weights' pretrained ALIKED branch; aliked-relief; tiny: tests)."),
+                                    "relit weights' pretrained ALIKED branch; aliked-relief, aliked-sunlit: pretrained depth branches; tiny: tests)."),
         size: str = typer.Option("640x480", "--size", help="Query and resized window size WIDTHxHEIGHT, pixels."),
         repeats: int = typer.Option(5, "--repeats", help="Timed runs per measurement (a count); the median is "
                                     "reported."),

@@ -19,7 +19,7 @@ def register(app: typer.Typer) -> None:
         triplets: Path = typer.Option(..., "--triplets", help="Triplets folder made by `mars-mbl make-triplets`."),
         out_dir: Path = typer.Option(..., "--out", help="Run folder: last.pt, best.pt, metrics.csv (e.g. runs/NAME)."),
         model: str = typer.Option("geoloftr", "--model", help="geoloftr or loftr."),
-        config: str = typer.Option("compact", "--config", help="Model config (geoloftr.config): aliked (pretrained ALIKED image branch, frozen; what ships), aliked-tuned (the same, its ALIKED blocks trained too), compact (CPU ResNet), full (the paper's), tiny (tests)."),
+        config: str = typer.Option("compact", "--config", help="Model config (geoloftr.config): aliked (pretrained ALIKED image branch, frozen; what ships), aliked-tuned (the same, its ALIKED blocks trained too), aliked-relief / aliked-sunlit (Geo-LoFTR: its depth branch ALIKED on the DTM shaded from three fixed lights / by the query's sun), compact (CPU ResNet), full (the paper's), tiny (tests)."),
         init: Path = typer.Option(None, "--init", help="Start from a checkpoint: public LoFTR (.ckpt), public Geo-LoFTR, or ours."),
         steps: int = typer.Option(None, "--steps", help="Optimizer steps in total (default 2000; with --resume, the run's own)."),
         batch: int = typer.Option(4, "--batch", help="Triplets per step (per process under torchrun)."),

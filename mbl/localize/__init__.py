@@ -90,7 +90,7 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
     # a relit area reaches past the windows: cast shadows and the relight's filters come in from outside
     box = windows_box(grid, windows, 0 if suns is None else int(math.ceil(cfg.relight_margin_m / grid.res)))
     elevation = open_elevation(inputs.map_path, grid, box.grid(grid).bounds, dtm)
-    m = _matcher(matcher, weights, relit=suns is not None)
+    m = _matcher(matcher, weights, suns)
     cfg = cfg.for_matcher(m)
     wc = open_cache(cache, inputs.map_path, m, elevation, cfg, suns, box)
     times["load"] = time.perf_counter() - t_start
@@ -165,12 +165,18 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
     return _finish(record, times, t_start, out, reason, **pose, **fields)
 
 
-def _matcher(matcher: str | Matcher | None, weights, relit: bool) -> Matcher:
+def _matcher(matcher: str | Matcher | None, weights, suns) -> Matcher:
     if isinstance(matcher, Matcher):
         if weights is not None:
             raise UserError("pass weights when naming the matcher, not with a Matcher instance")
-        return matcher
-    m = make_matcher(matcher or default_matcher(), None if weights is None else str(weights), relit=relit)
+        m = matcher
+    else:
+        m = make_matcher(matcher or default_matcher(), None if weights is None else str(weights), relit=suns is not None)
+    if m.needs_sun:  # a Geo-LoFTR that shades the DTM by the query's sun
+        if suns is None:
+            raise UserError(f"{m.weights}: these weights shade the DTM by the query's sun; add --relight (and "
+                            "--query-sun EL,AZ where the query's metadata has no sun)")
+        m.set_query_sun(suns.query_sun)
     if m.uses_depth and m.depth_input != "product":
         raise UserError(f"{m.weights}: trained with the true surface as its depth (train --depth-input "
                         f"{m.depth_input}, an oracle experiment); a flight has only the DTM: score it with "

@@ -46,6 +46,7 @@ class Matcher:
     name: str = ""
     uses_depth: bool = False  # True when window features depend on the window's depth
     depth_input: str = "product"  # the depth it was trained on (geoloftr.triplet_dataset.DEPTH_INPUTS)
+    needs_sun: bool = False  # True when window features depend on the query's sun too (`set_query_sun`)
     weights: str | None = None  # what the output reports as the weights used
     # How many of its matches localization keeps (LocalizeConfig leaves them to the matcher): the best
     # `top_k_per_window` of each window, then a global confidence threshold lowered until `min_matches`

@@ -98,13 +98,22 @@ class LoftrMatcher(Matcher):
         self._sha = _sha256(path)
         self._torch = torch
         self._query_memo = None
+        # a Geo-LoFTR whose depth branch shades the DTM by the query's sun (config `aliked-sunlit`)
+        self.needs_sun = self.uses_depth and self.model.config.needs_sun
+        self.query_sun: tuple[float, float] | None = None
+
+    def set_query_sun(self, sun) -> None:
+        """The query's sun (elevation, compass azimuth, degrees) for the windows encoded from now on; only
+        a sun-lit depth branch uses it, and it then names the window features (`identity`)."""
+        self.query_sun = None if sun is None else (float(sun[0]), float(sun[1]))
 
     def identity(self) -> str:
         import kornia
 
         # the window features depend on the libraries too (as SIFT's on OpenCV's)
+        sun = f":sun{self.query_sun[0]:g},{self.query_sun[1]:g}" if self.needs_sun and self.query_sun else ""
         return (f"{self.name}:{self._sha}:{self.model.config.name}"
-                f":torch{self._torch.__version__}:kornia{kornia.__version__}")
+                f":torch{self._torch.__version__}:kornia{kornia.__version__}{sun}")
 
     # -- tensors <-> cacheable features
     def _pad(self, images: list[np.ndarray], extra: list[np.ndarray] | None = None):
@@ -146,9 +155,15 @@ class LoftrMatcher(Matcher):
     def encode_windows(self, images: list[np.ndarray], depths: list[np.ndarray | None]) -> list[Features]:
         if self.uses_depth and any(d is None for d in depths):
             raise UserError("geoloftr needs each map window's depth; give the map's elevation (--dtm or _depth.tif)")
+        sun = None
+        if self.needs_sun:
+            if self.query_sun is None:
+                raise UserError(f"{self.weights}: this Geo-LoFTR shades the DTM by the query's sun; run with "
+                                "--relight and the query's sun (--query-sun EL,AZ or the query's metadata)")
+            sun = self._torch.tensor([self.query_sun] * len(images), dtype=self._torch.float32, device=self.device)
         x, d, mask = self._pad(images, depths if self.uses_depth else None)
         with self._torch.inference_mode():
-            feats = self.model.encode_map(x, d, mask)
+            feats = self.model.encode_map(x, d, mask, sun=sun)
         return [self._to_numpy(feats, i) for i in range(len(images))]
 
     def match_features(self, query: Features, window: Features) -> Matches:
