@@ -10,7 +10,7 @@ import stat
 import tempfile
 from pathlib import Path
 
-from .layout import sidecar_of
+from .layout import companions_of
 
 
 @contextlib.contextmanager
@@ -250,7 +250,8 @@ def check_writable(path: str | os.PathLike, option: str, folder: bool = False) -
 
 
 def check_outputs(outputs: dict, inputs) -> None:
-    """Refuse output paths that would overwrite an input of the same command or an input's sidecar.
+    """Refuse output paths that would overwrite an input of the same command or a file named from it (its
+    sidecar; a map's depth and truth depth, which readers take as that map's by name).
 
     outputs: option label -> path (None: not written); inputs: paths (None skipped). Paths are compared
     resolved, so `./a.tif`, `a.tif` and a symlink to it are the same file.
@@ -262,7 +263,8 @@ def check_outputs(outputs: dict, inputs) -> None:
         if p is None:
             continue
         p = Path(p)
-        protected.setdefault(sidecar_of(p).resolve(), f"the sidecar of the input {p}")
+        for companion, what in companions_of(p).items():
+            protected.setdefault(companion.resolve(), f"{what} of the input {p}")
         protected[p.resolve()] = f"the input {p}"
     seen: dict[Path, str] = {}
     for option, p in outputs.items():

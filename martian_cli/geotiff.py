@@ -20,6 +20,7 @@ import tifffile
 from .errors import UserError
 from .fileio import atomic_path, check_file
 from .frames import MARS_RADIUS_M, Grid, MarsCRS
+from .layout import sidecar_of
 
 TAG_PIXEL_SCALE, TAG_TIEPOINT, TAG_TRANSFORM = 33550, 33922, 34264
 TAG_GEOKEYS, TAG_GEODOUBLES, TAG_GEOASCII, TAG_GDAL_NODATA = 34735, 34736, 34737, 42113
@@ -170,9 +171,9 @@ def _grid_of(page, path) -> Grid:
     else:
         raise UserError(f"{path}: GeoTIFF has no georeferencing (ModelPixelScale+ModelTiepoint or "
                         "ModelTransformation); add it with gdal_translate -a_ullr/-a_srs")
+    crs = _crs_of(tags, path)  # first: degrees are refused as such, not as pixels that are not square
     if sx <= 0 or sy <= 0 or abs(sx - sy) > 1e-6 * sx:
         raise UserError(f"{path}: pixels must be square and north-up (scale {sx} x {sy}); resample it first")
-    crs = _crs_of(tags, path)
     if _raster_is_point(tags):
         x0, y0 = x0 - 0.5 * sx, y0 + 0.5 * sy
     return Grid(float(x0), float(y0), float(sx), int(page.imagewidth), int(page.imagelength), crs)
@@ -210,10 +211,27 @@ TO_EQUIRECTANGULAR = ("reproject it to Mars equirectangular metres first, e.g. g
                       "'+proj=eqc +lat_ts=LAT +lon_0=LON +R=3396190 +units=m' IN.tif OUT.tif (LAT, LON: the site's)")
 
 
+def _sidecar_crs(path) -> MarsCRS:
+    """The CRS a GeoKey-less GeoTIFF's sidecar records (as a render's `grid.crs`), or a UserError."""
+    import json
+
+    try:
+        crs = json.loads(sidecar_of(path).read_text())["grid"]["crs"]
+        if crs.get("projection", "equirectangular") != "equirectangular":
+            raise ValueError(crs.get("projection"))
+        return MarsCRS(float(crs.get("radius_m", MARS_RADIUS_M)), float(crs["lat_ts_deg"]), float(crs["lon0_deg"]))
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        raise UserError(f"{path}: has no CRS (no GeoKeys, and no sidecar .json recording one); assign the site's, e.g. "
+                        "gdal_edit.py -a_srs '+proj=eqc +lat_ts=LAT +lon_0=LON +R=3396190 +units=m' FILE.tif") from None
+
+
 def _crs_of(tags, path="") -> MarsCRS:
     """The Mars equirectangular CRS the GeoKeys describe; any other projection, geographic degrees, an
     Earth EPSG system, units other than metres or a shifted origin is refused (read as equirectangular,
-    it would give every pose a wrong latitude and longitude)."""
+    it would give every pose a wrong latitude and longitude). A file without GeoKeys takes the CRS its
+    sidecar (`<name>.json`, `grid.crs`) records, or is refused: read as lat_ts 0, lon0 0 it would be too."""
+    if TAG_GEOKEYS not in tags:
+        return _sidecar_crs(path)
     keys = _geokey_values(tags)
     model = keys.get(GT_MODEL_TYPE)
     if model not in (None, 1):
@@ -286,8 +304,30 @@ def read_geotiff(path: str | os.PathLike, window: tuple[int, int, int, int] | No
     return Raster(data, grid.window(c0, r0, w, h))
 
 
+def _map_depth_of(path: Path) -> tuple[str, Path] | None:
+    """(which, map sidecar) when `path` is a rendered map's depth or truth depth: the map's sidecar
+    (maps/<name>.json) names it so. Those hold metres below the map's z_top, not elevations."""
+    import json
+
+    for which, suffix in (("truth_depth", "_truth_depth"), ("depth", "_depth")):
+        if path.stem.endswith(suffix):
+            sidecar = path.with_name(path.stem[: -len(suffix)] + ".json")
+            try:
+                meta = json.loads(sidecar.read_text())
+            except (OSError, ValueError):
+                continue
+            if isinstance(meta, dict) and meta.get(which) == path.name:
+                return which.replace("_", " "), sidecar
+    return None
+
+
 def check_elevation_raster(path: str | os.PathLike, option: str = "--dtm") -> None:
-    """Refuse an 8-bit integer raster as an elevation model: it is an image (a map), not heights."""
+    """Refuse what is not an elevation model: an 8-bit integer raster (an image, a map), or a rendered map's
+    depth (metres below its z_top: the relief upside down)."""
+    depth = _map_depth_of(Path(path))
+    if depth is not None:
+        raise UserError(f"{option} {path}: is the {depth[0]} of the map {depth[1].with_suffix('.tif').name} (metres "
+                        f"below its z_top, as {depth[1].name} says), not an elevation; give the site's DTM (dtm.tif)")
     dtype = read_dtype(path)
     if dtype.kind in "ui" and dtype.itemsize == 1:
         raise UserError(f"{option} {path}: an 8-bit raster is an image, not an elevation model; give a DTM in "

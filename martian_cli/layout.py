@@ -71,6 +71,14 @@ class MapFiles(_RenderFiles):
         return _beside(self.image, "_truth_depth.tif")
 
 
+def companions_of(path: str | os.PathLike) -> dict[Path, str]:
+    """The files named from an input image, whether they exist yet or not (a reader takes them as the
+    image's by name): its sidecar, and as a map its depth and truth depth, as a query its depth."""
+    image = Path(path)
+    m, q = MapFiles(image), QueryFiles(image)
+    return {m.sidecar: "the sidecar", m.depth: "the depth", m.truth_depth: "the truth depth", q.depth: "the depth"}
+
+
 def map_files(folder: str | os.PathLike, name: str) -> MapFiles:
     """Map `name` of a render folder."""
     return MapFiles(Path(folder) / MAPS / f"{name}.tif")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import tifffile
@@ -83,8 +85,12 @@ def test_model_transformation_only_file_reads(tmp_path):
     matrix = [res, 0, 0, x0, 0, -res, 0, y0, 0, 0, 0, 0, 0, 0, 0, 1]
     path = tmp_path / "mt.tif"
     tifffile.imwrite(path, np.ones((16, 24), np.uint8), extratags=[(TAG_TRANSFORM, "d", 16, matrix, True)])
+    # no GeoKeys: the CRS comes from the sidecar, as a render's records it
+    (tmp_path / "mt.json").write_text(json.dumps({"grid": {"crs": {"projection": "equirectangular",
+                                                                   "lat_ts_deg": 18.4, "lon0_deg": 77.45}}}))
     g = read_grid(path)
     assert (g.x0, g.y0, g.res, g.width, g.height) == (x0, y0, res, 24, 16)
+    assert (g.crs.lat_ts_deg, g.crs.lon0_deg) == (18.4, 77.45)
     with rasterio.open(path) as ds:
         assert (ds.transform.c, ds.transform.f, ds.transform.a) == (x0, y0, res)
     rotated = [res, 0.1, 0, x0, 0.1, -res, 0, y0, 0, 0, 0, 0, 0, 0, 0, 1]
@@ -94,6 +100,30 @@ def test_model_transformation_only_file_reads(tmp_path):
     noise = [res, 1e-9, 0, x0, -1e-9, -res, 0, y0, 0, 0, 0, 0, 0, 0, 0, 1]  # float noise of a reprojection
     tifffile.imwrite(path, np.ones((4, 4), np.uint8), extratags=[(TAG_TRANSFORM, "d", 16, noise, True)])
     assert read_grid(path).res == res
+
+
+def test_a_geotiff_without_a_crs_is_refused_not_read_at_longitude_0(tmp_path):
+    """Read as lat_ts 0, lon0 0, a map without GeoKeys gave every pose a wrong longitude, marked ok."""
+    path = tmp_path / "nocrs.tif"
+    matrix = [0.5, 0, 0, 10.0, 0, -0.5, 0, 20.0, 0, 0, 0, 0, 0, 0, 0, 1]
+    tifffile.imwrite(path, np.ones((4, 4), np.float32), extratags=[(TAG_TRANSFORM, "d", 16, matrix, True)])
+    with pytest.raises(UserError, match="has no CRS .* gdal_edit.py -a_srs"):
+        read_grid(path)
+    (tmp_path / "nocrs.json").write_text(json.dumps({"note": "a sidecar without a grid"}))
+    with pytest.raises(UserError, match="has no CRS"):
+        read_grid(path)
+
+
+def test_geographic_degrees_are_named_before_their_pixels_shape(tmp_path):
+    """Degree pixels are seldom square: the message says to reproject, not to resample."""
+    from rasterio.transform import from_origin
+
+    path = tmp_path / "geo.tif"
+    with rasterio.open(path, "w", driver="GTiff", width=4, height=4, count=1, dtype="float32",
+                       crs="+proj=longlat +R=3396190 +no_defs", transform=from_origin(77.0, 18.5, 0.001, 0.0008)) as ds:
+        ds.write(np.ones((1, 4, 4), np.float32))
+    with pytest.raises(UserError, match="geographic .* reproject"):
+        read_grid(path)
 
 
 # ------------------------------------------------------------------- corrupt files (issue 14)
@@ -126,12 +156,15 @@ def test_a_corrupt_or_truncated_geotiff_is_a_user_error_naming_the_file(tmp_path
 
 
 def test_unsigned_integer_no_data_is_nan_when_read_as_elevation(tmp_path):
-    from martian_cli.geotiff import TAG_GDAL_NODATA, TAG_PIXEL_SCALE, TAG_TIEPOINT
+    from martian_cli.geotiff import TAG_GDAL_NODATA, TAG_PIXEL_SCALE, TAG_TIEPOINT, _geokeys
 
     z = np.array([[100, 65535], [200, 300]], np.uint16)
     path = tmp_path / "dtm_u16.tif"
+    d, dbl, asc = _geokeys(MarsCRS())
     tifffile.imwrite(path, z, extratags=[(TAG_PIXEL_SCALE, "d", 3, (1.0, 1.0, 0.0), True),
                                          (TAG_TIEPOINT, "d", 6, (0, 0, 0, 0.0, 2.0, 0.0), True),
+                                         (34735, "H", len(d), d, True), (34736, "d", len(dbl), dbl, True),
+                                         (34737, "s", 0, asc, True),
                                          (TAG_GDAL_NODATA, "s", 0, "65535", True)])
     heights = read_geotiff(path, elevation=True).data
     assert heights.dtype == np.float32 and np.isnan(heights[0, 1])

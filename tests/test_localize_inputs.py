@@ -220,6 +220,30 @@ def test_an_8_bit_dtm_is_refused(scene, tmp_path):
     assert len(res.output.strip().splitlines()) == 1 and not out.exists()
 
 
+@pytest.mark.parametrize("which", ["depth", "truth_depth"])
+def test_a_maps_own_depth_as_dtm_is_refused(scene, own_scene, which):
+    """A rendered map's depth (metres below its z_top, named in its sidecar) is the relief upside down."""
+    d = own_scene
+    depth = d / f"map_{which}.tif"
+    dtm = scene.site.dtm()
+    write_geotiff(depth, (np.nanmax(dtm.data) + 1.0 - dtm.data).astype(np.float32), dtm.grid)
+    write_json(d / "map.json", {"image": "map.tif", which: depth.name})
+    out = d / "pose.json"
+    res = runner.invoke(app, ["localize", str(d / "q.png"), "--map", str(d / "map.tif"), "--dtm", str(depth),
+                              "--out", str(out)])
+    assert res.exit_code == 2 and f"is the {which.replace('_', ' ')} of the map map.tif" in res.output, res.output
+    assert len(res.output.strip().splitlines()) == 1 and not out.exists()
+
+
+def test_a_cache_that_is_a_file_is_refused_before_the_work(scene, tmp_path):
+    (tmp_path / "afile").write_text("x")
+    out = tmp_path / "pose.json"
+    res = runner.invoke(app, ["localize", str(scene.query), "--map", str(scene.map), "--dtm", str(scene.dtm),
+                              "--cache", str(tmp_path / "afile"), "--out", str(out)])
+    assert res.exit_code == 2 and "--cache" in res.output and "give a folder" in res.output, res.output
+    assert len(res.output.strip().splitlines()) == 1 and not out.exists()
+
+
 def test_unknown_acceptance_level_is_refused(scene):
     res = runner.invoke(app, ["localize", str(scene.query), "--map", str(scene.map), "--dtm", str(scene.dtm),
                               "--accept", "loose"])

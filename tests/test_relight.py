@@ -376,8 +376,11 @@ def test_cli_bad_input_exits_2_with_one_line_and_writes_nothing(files, case_name
 # ------------------------------------------------------------------------ outputs vs inputs (issue 14)
 
 @pytest.mark.parametrize("target, confidence", [("map.tif", None), ("dtm.tif", None), ("map.json", None),
-                                                ("relit.tif", "dtm.tif"), ("relit.tif", "map.tif")])
+                                                ("relit.tif", "dtm.tif"), ("relit.tif", "map.tif"),
+                                                ("map_depth.tif", None), ("map_truth_depth.tif", None)])
 def test_cli_refuses_an_output_that_is_an_input_or_its_sidecar(files, target, confidence):
+    """An output on an input, its sidecar, or a map's depth or truth depth (localize reads them as that map's
+    by name) is refused in one line, and no file changes."""
     (files / "map.json").write_text(json.dumps({"sun": {"elevation_deg": 20.0, "azimuth_deg": 45.0}}))
     before = {p.name: p.read_bytes() for p in files.iterdir() if p.is_file()}
     extra = [] if confidence is None else ["--confidence", files / confidence]

@@ -11,6 +11,7 @@ from typing import Optional
 import typer
 
 from martian_cli.errors import UserError
+from martian_cli.fileio import check_writable
 
 from .common import az_convention_help, console, parse_floats, parse_sun, user_errors
 
@@ -104,6 +105,8 @@ def register(app: typer.Typer) -> None:
             raise UserError("give the search area either as --search-size or as --prior-sigma (its 3-sigma box), "
                             "not both")
         cfg = LocalizeConfig() if config is None else load_config(config)
+        if cache is not None:
+            check_writable(cache, "--cache", folder=True)
         if dtm_sigma is not None and not (math.isfinite(dtm_sigma) and dtm_sigma >= 0):
             raise UserError(f"--dtm-sigma {dtm_sigma}: the DTM's vertical error must be a number of metres >= 0")
         flags = {"search_size_m": search_size, "accept": accept, "tilt_prior_sigma_deg": tilt_sigma,
