@@ -86,8 +86,9 @@ def _geokeys(crs: MarsCRS) -> tuple[list[int], list[float], str]:
     return directory, doubles, "".join(ascii_parts)
 
 
-def write_geotiff(path: str | os.PathLike, data: np.ndarray, grid: Grid) -> Path:
-    """Write a single-band raster atomically; tiled and deflate-compressed when large."""
+def write_geotiff(path: str | os.PathLike, data: np.ndarray, grid: Grid, nodata: float | None = None) -> Path:
+    """Write a single-band raster atomically; tiled and deflate-compressed when large. Floats carry the
+    no-data tag NaN; an integer raster carries `nodata` when given (GDAL's tag)."""
     data = np.asarray(data)
     if data.ndim != 2 or data.shape != grid.shape:
         raise ValueError(f"raster shape {data.shape} does not match grid {grid.shape}")
@@ -101,6 +102,8 @@ def write_geotiff(path: str | os.PathLike, data: np.ndarray, grid: Grid) -> Path
     ]
     if data.dtype.kind == "f":
         tags.append((TAG_GDAL_NODATA, "s", 0, "nan", True))
+    elif nodata is not None:
+        tags.append((TAG_GDAL_NODATA, "s", 0, f"{nodata:g}", True))
     large = data.size >= 1024 * 1024
     path = Path(path)
     with atomic_path(path) as tmp:
@@ -119,6 +122,21 @@ def read_grid(path: str | os.PathLike) -> Grid:
             return _grid_of(tif.pages[0], path)
     except tifffile.TiffFileError as exc:
         raise UserError(f"{path}: not a readable TIFF ({exc})") from None
+
+
+def read_nodata(path: str | os.PathLike) -> float | None:
+    """The GDAL no-data value a GeoTIFF declares (a number; NaN for floats' "nan"), or None."""
+    path = check_file(path, "a GeoTIFF file")
+    try:
+        with tifffile.TiffFile(path) as tif:
+            tags = tif.pages[0].tags
+            text = str(tags[TAG_GDAL_NODATA].value).strip() if TAG_GDAL_NODATA in tags else ""
+    except tifffile.TiffFileError as exc:
+        raise UserError(f"{path}: not a readable TIFF ({exc})") from None
+    try:
+        return float(text) if text else None
+    except ValueError:
+        return None
 
 
 def read_dtype(path: str | os.PathLike) -> np.dtype:
@@ -157,6 +175,9 @@ def sample_max(path: str | os.PathLike) -> float:
 
 def _grid_of(page, path) -> Grid:
     tags = page.tags
+    if page.samplesperpixel > 1 and int(page.planarconfig) == 2:  # GDAL's INTERLEAVE=BAND
+        raise UserError(f"{path}: {page.samplesperpixel} bands stored band by band; give a single-band raster "
+                        "(gdal_translate -b 1 IN.tif OUT.tif)")
     if TAG_TRANSFORM in tags:
         m = np.asarray(tags[TAG_TRANSFORM].value, dtype=np.float64).reshape(4, 4)
         # a rotation term of float noise (1e-9 of a pixel, left by a reprojection) is still north-up:

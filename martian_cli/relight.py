@@ -52,10 +52,11 @@ ALGORITHM_VERSION = 3
 
 
 def relight(map_img: np.ndarray, dtm_on_map_grid: np.ndarray, res_m: float, map_sun, target_sun,
-            config: RelightConfig = RelightConfig()) -> tuple[np.ndarray, np.ndarray]:
+            config: RelightConfig = RelightConfig(), valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Relight `map_img` (lit by `map_sun`) to `target_sun` with the DTM on the same grid.
 
-    map_img: 2-D grayscale (uint8/uint16 DN or float; NaN = no data); dtm_on_map_grid: float32
+    map_img: 2-D grayscale (uint8/uint16 DN or float; NaN = no data; `valid`: False where an integer
+    map's no-data value stands, which comes back 0 with confidence 0); dtm_on_map_grid: float32
     metres on the same grid, NaN no-data; res_m: metres per pixel; suns: (elevation, compass azimuth)
     degrees. Returns (relit image of the map's dtype and exposure, confidence float32 0..1).
     """
@@ -72,13 +73,15 @@ def relight(map_img: np.ndarray, dtm_on_map_grid: np.ndarray, res_m: float, map_
     target_sun = check_sun(target_sun, "target sun")
     if not np.isfinite(dtm).any():
         raise UserError("the DTM has no valid elevation over the map; give a DTM that covers it")
-    valid = np.isfinite(img) if img.dtype.kind == "f" else np.ones(img.shape, bool)
+    dtype = img.dtype
+    valid = (np.isfinite(img) if img.dtype.kind == "f" else np.ones(img.shape, bool)) & \
+        (True if valid is None else np.asarray(valid, bool))
     if not valid.any():
         raise UserError("the map has no valid pixels")
     if not valid.all():  # no-data filled from its neighbours (as DTM holes are), so it enters no fit or filter
-        img = fill_nearest(img.astype(np.float32))
+        img = fill_nearest(np.where(valid, img.astype(np.float32), np.float32(np.nan)))
     cfg = config
-    is_int = img.dtype.kind in "ui"
+    is_int = dtype.kind in "ui"
     eps = np.float32(0.5 if is_int else max(float(np.nanmax(img)), 1e-12) * 1e-3)
 
     def log_img(a):
@@ -148,7 +151,7 @@ def relight(map_img: np.ndarray, dtm_on_map_grid: np.ndarray, res_m: float, map_
         scale = float(np.sum(img[valid], dtype=np.float64)) / max(float(np.sum(relit[valid], dtype=np.float64)), 1e-12)
         relit *= np.float32(scale)
     if is_int:
-        return np.clip(np.round(np.nan_to_num(relit)), 0, np.iinfo(img.dtype).max).astype(img.dtype), confidence
+        return np.clip(np.round(np.nan_to_num(relit)), 0, np.iinfo(dtype).max).astype(dtype), confidence
     return relit.astype(np.float32), confidence
 
 

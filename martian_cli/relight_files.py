@@ -8,9 +8,11 @@ import os
 import time
 from pathlib import Path
 
+import numpy as np
+
 from .errors import UserError
 from .fileio import check_outputs, check_writable
-from .geotiff import read_dtm_cover, read_geotiff, read_grid, write_geotiff
+from .geotiff import read_dtm_cover, read_geotiff, read_grid, read_nodata, write_geotiff
 from .map_sun import required_map_sun
 from .relight import relight
 from .relight_config import RelightConfig
@@ -63,8 +65,16 @@ def relight_geotiff(map_path: str | os.PathLike, dtm_path: str | os.PathLike, ou
 
     image = read_geotiff(map_path)
     dtm = resample_to(read_geotiff(dtm_path, window, elevation=True), grid)
-    relit, conf = relight(image.data, dtm, grid.res, map_sun, target_sun, config)
-    write_geotiff(out_path, relit, grid)
+    # an integer map's no-data (a collar, a gap) stays no-data: out of every fit, written back as it was
+    nodata = read_nodata(map_path) if image.data.dtype.kind in "ui" else None
+    valid = None if nodata is None else image.data != nodata
+    relit, conf = relight(image.data, dtm, grid.res, map_sun, target_sun, config, valid=valid)
+    if valid is not None:
+        top = np.iinfo(relit.dtype).max
+        clash = valid & (relit == nodata)  # a relit pixel may not read as no-data
+        relit[clash] = nodata + 1 if nodata < top else nodata - 1
+        relit[~valid] = nodata
+    write_geotiff(out_path, relit, grid, nodata=nodata)
     write_geotiff(conf_path, conf, grid)
     return {"map": str(map_path), "dtm": str(dtm_path), "out": str(out_path), "confidence": str(conf_path),
             "map_sun": list(map_sun), "target_sun": list(target_sun), "when": when,

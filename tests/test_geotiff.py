@@ -126,6 +126,17 @@ def test_geographic_degrees_are_named_before_their_pixels_shape(tmp_path):
         read_grid(path)
 
 
+def test_bands_stored_band_by_band_are_refused_not_read_as_three_rows(tmp_path):
+    path = tmp_path / "rgb.tif"
+    write_geotiff(tmp_path / "one.tif", np.ones((8, 8), np.uint8), Grid(0.0, 8.0, 1.0, 8, 8))
+    with rasterio.open(tmp_path / "one.tif") as src:
+        profile = {**src.profile, "count": 3, "interleave": "band"}
+    with rasterio.open(path, "w", **profile) as dst:
+        dst.write(np.ones((3, 8, 8), np.uint8))
+    with pytest.raises(UserError, match="3 bands stored band by band.*gdal_translate -b 1"):
+        read_grid(path)
+
+
 # ------------------------------------------------------------------- corrupt files (issue 14)
 
 def _damaged(tmp_path, shape, kind):

@@ -435,3 +435,33 @@ def test_a_uint16_dtm_no_data_gets_no_confidence(files):
     assert code == 0, text
     conf = read_geotiff(files / "relit_confidence.tif").data
     assert conf[:, : conf.shape[1] // 2 - 4].max() == 0.0 and conf[:, conf.shape[1] // 2 + 4:].max() > 0.5
+
+
+@pytest.mark.parametrize("nodata", [0, 255])
+def test_cli_keeps_an_integer_maps_no_data(files, baked_site, nodata):
+    """A uint8 map's no-data collar (GDAL's tag) stays no-data, tagged, with confidence 0, and no relit
+    pixel reads as no-data; the rest is relit as without the collar (up to the exposure, which is fitted
+    over the valid pixels)."""
+    rasterio = pytest.importorskip("rasterio")
+    ortho = baked_site.ortho()
+    assert ortho.data.dtype == np.uint8
+    clean = np.clip(ortho.data, 1, 254)  # the value marks the collar alone
+    data = clean.copy()
+    collar = np.zeros(data.shape, bool)
+    collar[: data.shape[0] // 4] = True
+    data[collar] = nodata
+    write_geotiff(files / "collar.tif", data, ortho.grid, nodata=nodata)
+    write_geotiff(files / "clean.tif", clean, ortho.grid)
+    sun = ["--map-sun", "20,45", "--query-sun", "40,225"]
+    code, text = run([files / "collar.tif", "--dtm", files / "dtm.tif", *sun, "--out", files / "relit.tif"])
+    assert code == 0, text
+    code, text = run([files / "clean.tif", "--dtm", files / "dtm.tif", *sun, "--out", files / "whole.tif"])
+    assert code == 0, text
+    with rasterio.open(files / "relit.tif") as a, rasterio.open(files / "relit_confidence.tif") as c, \
+            rasterio.open(files / "whole.tif") as w:
+        relit, conf, whole = a.read(1), c.read(1), w.read(1)
+        assert a.nodata == nodata
+    assert (relit[collar] == nodata).all() and (conf[collar] == 0).all()
+    assert not (relit[~collar] == nodata).any()
+    far = slice(data.shape[0] // 2, None)  # away from the collar, where its fill cannot reach
+    assert np.corrcoef(relit[far].ravel(), whole[far].ravel())[0, 1] > 0.95
