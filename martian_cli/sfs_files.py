@@ -145,7 +145,10 @@ def _check_inputs(map_paths: list[Path], dtm_path: Path, map_suns):
     suns = []
     for i, p in enumerate(map_paths):
         suns.append(check_sun(map_suns[i] if map_suns else required_map_sun(p), f"the sun of {p}"))
-    dtm_grid, _ = read_dtm_cover(dtm_path, grid, what=f"the map {map_paths[0]}")
+    dtm_grid, window = read_dtm_cover(dtm_path, grid, what=f"the map {map_paths[0]}")
+    if not np.isfinite(read_geotiff(dtm_path, window, elevation=True).data).any():
+        raise UserError(f"--dtm {dtm_path}: no valid elevation over the map (all no-data); give a DTM with "
+                        "heights there")
     return grid, dtm_grid, suns
 
 

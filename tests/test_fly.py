@@ -270,6 +270,8 @@ def _bad(site, tmp):
         "drift < 0": (["--vio-drift", "-0.01"], "0 or more"),
         "query too small": (["--size", "64x48"], "at least 64 px on each side"),
         "length inf": (["--length", "inf"], "finite positive"),
+        "length huge": (["--length", "1e9"], "at most 100 km"),  # its plan ran for minutes without a word
+        "whole-map fixes < 0": (["--whole-map-fixes", "-1"], "--whole-map-fixes -1: a count"),
         "map without georeferencing": (["--map", str(tmp / "plain.tif")], "no georeferencing"),
         "map of another site": (["--map", str(_site_map(site, tmp, {"site": "synth-seed99-256m"}))],
                                 "rendered from site 'synth-seed99-256m'"),
@@ -315,7 +317,8 @@ def test_suns_in_the_martian_convention_reach_the_flight_as_compass(site, tmp_pa
 
 
 @pytest.mark.parametrize("case", ["plan outside", "altitude low", "altitude high", "fix interval 0",
-                                  "fix interval < 0", "drift < 0", "query too small", "length inf",
+                                  "fix interval < 0", "drift < 0", "query too small", "length inf", "length huge",
+                                  "whole-map fixes < 0",
                                   "map without georeferencing",
                                   "map of another site"])
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(site, tmp_path, case):

@@ -233,6 +233,8 @@ def test_bad_input_is_one_line_exit_2_nothing_written(site, tmp_path):
     small = read_geotiff(dtm)
     write_geotiff(tmp_path / "dtm_small.tif", small.data[:32, :32], small.grid.window(0, 0, 32, 32))
     assert "cover" in _bad(tmp_path, m, "--dtm", tmp_path / "dtm_small.tif")
+    write_geotiff(tmp_path / "dtm_nan.tif", np.full(small.data.shape, np.nan, np.float32), small.grid)
+    assert "no valid elevation" in _bad(tmp_path, m, "--dtm", tmp_path / "dtm_nan.tif")  # it wrote NaN rasters
     elsewhere = write_map(tmp_path, "elsewhere", img, Grid(grid.x0 + 5000.0, grid.y0, RES, grid.width, grid.height,
                                                               grid.crs), (30.0, 0.0))
     assert "different sites" in _bad(tmp_path, m, "--dtm", dtm, "--map", elsewhere)

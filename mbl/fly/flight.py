@@ -53,6 +53,9 @@ from .vio import VioConfig, integrate
 
 MAP_NAME = "map"
 FLIGHT_JSON = "flight.json"
+# The longest traverse one run plans: Ingenuity flew 17 km in all its 72 flights (NASA/JPL, 2024); a
+# longer --length is a typo, and its plan alone would take minutes without a word
+MAX_LENGTH_M = 100_000.0
 
 
 @dataclass(frozen=True)
@@ -88,6 +91,9 @@ class FlyConfig:
                         ("--prior-sigma", self.prior_sigmas)):
             if not (math.isfinite(v) and v > 0):
                 raise UserError(f"{name} {v}: must be a finite positive number")
+        if self.length_m > MAX_LENGTH_M:
+            raise UserError(f"--length {self.length_m:g} m: at most {MAX_LENGTH_M / 1000:g} km (Ingenuity flew 17 km "
+                            "in all its flights); fly a long campaign as several flights")
         if not (math.isfinite(self.fix_every_m) and self.fix_every_m > 0):
             raise UserError(f"--fix-every {self.fix_every_m} m: the fix interval must be positive metres")
         if self.matcher not in MATCHERS:
@@ -98,7 +104,7 @@ class FlyConfig:
                                                          and self.imu_tilt_sigma_deg > 0):
             raise UserError(f"--imu-tilt-sigma {self.imu_tilt_sigma_deg}: a positive number of degrees")
         if self.whole_map_fixes < 0:
-            raise UserError(f"whole-map fixes {self.whole_map_fixes}: 0 or more")
+            raise UserError(f"--whole-map-fixes {self.whole_map_fixes}: a count, 0 or more")
         smallest = LocalizeConfig().min_query_px  # what every fix's localize would refuse, refused before flying
         if min(self.camera.width, self.camera.height) < smallest:
             raise UserError(f"--size {self.camera.width}x{self.camera.height}: localize needs at least {smallest} px "
