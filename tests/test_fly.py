@@ -272,6 +272,7 @@ def _bad(site, tmp):
         "length inf": (["--length", "inf"], "finite positive"),
         "length huge": (["--length", "1e9"], "at most 100 km"),  # its plan ran for minutes without a word
         "whole-map fixes < 0": (["--whole-map-fixes", "-1"], "--whole-map-fixes -1: a count"),
+        "map lmst malformed": (["--map-lmst", "99:00"], "--map-lmst LMST '99:00'"),
         "map without georeferencing": (["--map", str(tmp / "plain.tif")], "no georeferencing"),
         "map of another site": (["--map", str(_site_map(site, tmp, {"site": "synth-seed99-256m"}))],
                                 "rendered from site 'synth-seed99-256m'"),
@@ -318,7 +319,7 @@ def test_suns_in_the_martian_convention_reach_the_flight_as_compass(site, tmp_pa
 
 @pytest.mark.parametrize("case", ["plan outside", "altitude low", "altitude high", "fix interval 0",
                                   "fix interval < 0", "drift < 0", "query too small", "length inf", "length huge",
-                                  "whole-map fixes < 0",
+                                  "whole-map fixes < 0", "map lmst malformed",
                                   "map without georeferencing",
                                   "map of another site"])
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(site, tmp_path, case):
@@ -326,6 +327,16 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(site, tmp_path, case):
     args, text = cases[case]
     out = tmp_path / "out"
     assert_one_line_error(runner.invoke(app, ["fly", *common, *args, "--out", str(out)]), text)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("args, text", [(["--lmst", "9h"], "--lmst LMST '9h': expected HH:MM"),
+                                        (["--date", "2031-13-01"], "expected an Earth date")])
+def test_a_malformed_flight_time_is_named_before_the_site_is_read(tmp_path, args, text):
+    """Found by probing: the site's checks came first and hid these behind another message."""
+    out = tmp_path / "out"
+    assert_one_line_error(runner.invoke(app, ["fly", "--site", str(tmp_path / "no-site"), *args, "--out", str(out)]),
+                          text)
     assert not out.exists()
 
 

@@ -33,7 +33,7 @@ from martian_cli.progress import progress_bar
 from martian_cli.render import MapRequest, SiteRenderer, check_elevation, make_sun
 from martian_cli.render_files import write_map, write_observation
 from martian_cli.site import Site, load_site, sample_bilinear
-from martian_cli.sun import Sun, sun_for
+from martian_cli.sun import Sun, parse_date, parse_lmst, sun_for
 from mbl.cache import content_stamp
 from mbl.gravity_pnp import imu_tilt_reading
 from mbl.localize import LocalizeConfig, localize, resolve_map_sun
@@ -114,6 +114,13 @@ class FlyConfig:
         for sun in (self.sun, self.map_sun):
             if sun is not None:
                 check_elevation(sun[0])
+        # the times' form, before anything reads the site (their Mars24 suns are checked where computed)
+        parse_date(self.date)
+        for option, text in (("--lmst", self.lmst), ("--map-lmst", self.map_lmst)):
+            try:
+                parse_lmst(text)
+            except UserError as exc:
+                raise UserError(f"{option} {exc}") from None
 
 
 def fly(out: str | os.PathLike, site: str | os.PathLike | None = None, map_path: str | os.PathLike | None = None,
