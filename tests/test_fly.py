@@ -273,6 +273,8 @@ def _bad(site, tmp):
         "length huge": (["--length", "1e9"], "at most 100 km"),  # its plan ran for minutes without a word
         "whole-map fixes < 0": (["--whole-map-fixes", "-1"], "--whole-map-fixes -1: a count"),
         "map lmst malformed": (["--map-lmst", "99:00"], "--map-lmst LMST '99:00'"),
+        "weights for sift": (["--matcher", "sift", "--weights", str(tmp / "plain.tif")], "--weights is for --matcher"),
+        "weights missing": (["--matcher", "loftr", "--weights", str(tmp / "none.pt")], "no such file"),
         "map without georeferencing": (["--map", str(tmp / "plain.tif")], "no georeferencing"),
         "map of another site": (["--map", str(_site_map(site, tmp, {"site": "synth-seed99-256m"}))],
                                 "rendered from site 'synth-seed99-256m'"),
@@ -315,11 +317,15 @@ def test_suns_in_the_martian_convention_reach_the_flight_as_compass(site, tmp_pa
     assert_one_line_error(runner.invoke(app, [*args, "--az-convention", "martian"]), "recorded")
     assert seen["sun"] == (40.0, 90.0) and seen["map_sun"] == (30.0, 0.0)  # east, north: compass 90, 0
     assert_one_line_error(runner.invoke(app, [*args, "--az-convention", "polar"]), "unknown azimuth convention")
+    (tmp_path / "w.pt").write_bytes(b"weights")  # a checkpoint of the user's reaches the fixes' localize
+    assert_one_line_error(runner.invoke(app, [*args, "--matcher", "geoloftr", "--weights", str(tmp_path / "w.pt")]),
+                          "recorded")
+    assert seen["weights"] == str(tmp_path / "w.pt") and seen["matcher"] == "geoloftr"
 
 
 @pytest.mark.parametrize("case", ["plan outside", "altitude low", "altitude high", "fix interval 0",
                                   "fix interval < 0", "drift < 0", "query too small", "length inf", "length huge",
-                                  "whole-map fixes < 0", "map lmst malformed",
+                                  "whole-map fixes < 0", "map lmst malformed", "weights for sift", "weights missing",
                                   "map without georeferencing",
                                   "map of another site"])
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(site, tmp_path, case):

@@ -51,6 +51,9 @@ def register(app: typer.Typer) -> None:
         matcher: str = typer.Option(MOVED_SUN_MATCHER, "--matcher", help=f"Matcher of the fixes: one of "
                                     f"{', '.join(MATCHERS)}; default {MOVED_SUN_MATCHER}, localize's choice once the "
                                     "sun has moved (sift is 4-5x faster and right at the map's own sun only)."),
+        weights: Optional[Path] = typer.Option(None, "--weights", help="A loftr/geoloftr checkpoint for the fixes "
+                                               "(default: the shipped one; with --relight the one trained on relit "
+                                               "maps)."),
         relight: bool = typer.Option(True, "--relight/--no-relight", help="Re-shade each fix's search area from the "
                                      "map's sun to the flight's before matching (localize's advice when the flight's "
                                      "sun is known)."),
@@ -88,7 +91,7 @@ def register(app: typer.Typer) -> None:
         cfg = replace(base, length_m=length, altitude_m=altitude, speed_m_s=speed, fix_every_m=fix_every,
                       date=date or base.date, lmst=lmst or base.lmst, sun=parse_sun(sun, "--sun", az_convention),
                       map_lmst=map_lmst, map_sun=parse_sun(map_sun, "--map-sun", az_convention), matcher=matcher,
-                      relight=relight,
+                      weights=None if weights is None else str(weights), relight=relight,
                       prior_sigmas=prior_sigma, seed=seed, camera=PinholeCamera.from_lens(w, h, 32.0, 80.0),
                       render=RenderSettings(engine=engine, device=device, samples=samples),
                       vio=replace(VioConfig(), drift=vio_drift), whole_map_fixes=whole_map_fixes,

@@ -24,7 +24,7 @@ import numpy as np
 
 from martian_cli.blender import RenderSettings
 from martian_cli.errors import UserError
-from martian_cli.fileio import check_writable, file_is_whole, read_json, write_json
+from martian_cli.fileio import check_file, check_writable, file_is_whole, read_json, write_json
 from martian_cli.frames import MARTIAN_CAMERA, Grid, PinholeCamera
 from martian_cli.geotiff import read_grid
 from martian_cli.layout import SITE_FILES, SITE_JSON, MapFiles, map_files, query_files
@@ -71,6 +71,7 @@ class FlyConfig:
     map_lmst: str = "15:00"  # the map fly renders when none is given: imaged this LMST on the same date,
     map_sun: tuple[float, float] | None = None  # or under this sun; with a given map, that map's sun
     matcher: str = MOVED_SUN_MATCHER  # the map's sun is another time of day's: localize's advice then
+    weights: str | None = None  # a loftr/geoloftr checkpoint for the fixes (None: the shipped one)
     relight: bool = True  # localize's advice when the flight's sun is known (it always is here)
     prior_sigmas: float = 3.0  # half-side of the search box in standard deviations of the prediction
     seed: int = 0
@@ -98,6 +99,13 @@ class FlyConfig:
             raise UserError(f"--fix-every {self.fix_every_m} m: the fix interval must be positive metres")
         if self.matcher not in MATCHERS:
             raise UserError(f"unknown matcher {self.matcher!r}; use one of: {', '.join(MATCHERS)}")
+        if self.weights is not None:
+            if self.matcher not in ("loftr", "geoloftr"):
+                raise UserError(f"--weights is for --matcher loftr or geoloftr, not {self.matcher}")
+            try:
+                check_file(self.weights, "a checkpoint")
+            except UserError as exc:
+                raise UserError(f"--weights {exc}") from None
         if self.seed < 0:
             raise UserError(f"--seed {self.seed}: a non-negative integer")
         if self.imu_tilt_sigma_deg is not None and not (math.isfinite(self.imu_tilt_sigma_deg)
@@ -243,6 +251,8 @@ def _identity(s: Site, map_path: Path | None, wps: list[Waypoint], cfg: FlyConfi
     if map_path is not None:
         given = MapFiles(map_path)
         files += [p for p in (given.image, given.depth, given.sidecar) if p.is_file()]
+    if cfg.weights is not None:  # other weights of the same name are another flight
+        files.append(Path(cfg.weights))
     d = {"kind": "mars-mbl fly", "site": str(s.folder.resolve()),
          "map": str(map_path.resolve()) if map_path is not None else f"rendered: map/maps/{MAP_NAME}.tif",
          "files": {str(p.resolve()): content_stamp(p)["digest"] for p in files if p.is_file()},
@@ -380,7 +390,7 @@ def _localize_cached(path: Path, query: Path, map_path: Path, grid: Grid, cfg: F
             return r
     depth = MapFiles(map_path).depth
     return localize(query, map_path, dtm=None if depth.exists() else s.path("dtm"), matcher=cfg.matcher,
-                    config=_localize_config(cfg, altitude_m), out=path, relight=cfg.relight,
+                    weights=cfg.weights, config=_localize_config(cfg, altitude_m), out=path, relight=cfg.relight,
                     map_sun=cfg.map_sun if cfg.relight else None,  # a given map's, or the one fly rendered under
                     query_sun=(sun.elevation_deg, sun.azimuth_deg) if cfg.relight else None, **prior)
 
