@@ -68,7 +68,8 @@ class SfsConfig:
         if self.model not in MODELS:
             raise UserError(f"unknown shading model {self.model!r}; choose one of {', '.join(MODELS)}")
         if not 0.0 < self.sky < 1.0:
-            raise UserError(f"sky term {self.sky} must be in (0, 1): shadows need some light")
+            raise UserError(f"--sky {self.sky}: the sky term must lie strictly between 0 and 1 (shadows need some "
+                            "light, and the sun some share)")
         for name in ("photometric_sigma", "tie_error_m", "tie_smoothing_m", "tie_weight", "albedo_res_m",
                      "shadow_sigma_m", "pad_m"):
             v = getattr(self, name)
@@ -78,9 +79,12 @@ class SfsConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0.0):
                 raise UserError(f"sfs {name} = {v} must be a number >= 0")
-        if not (1 <= self.levels <= 6 and self.iterations >= 1 and self.tile_px >= 64):
-            raise UserError(f"sfs levels {self.levels} (1..6), iterations {self.iterations} (>= 1) and "
-                            f"tile_px {self.tile_px} (>= 64) are out of range")
+        if not 1 <= self.levels <= 6:
+            raise UserError(f"sfs levels {self.levels}: 1 to 6 resolution levels")
+        if self.iterations < 1:
+            raise UserError(f"--iterations {self.iterations}: at least 1 L-BFGS iteration per level")
+        if self.tile_px < 64:
+            raise UserError(f"--tile-px {self.tile_px}: tiles of at least 64 map pixels")
 
 
 @dataclass

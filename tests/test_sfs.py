@@ -235,6 +235,9 @@ def test_bad_input_is_one_line_exit_2_nothing_written(site, tmp_path):
     assert "cover" in _bad(tmp_path, m, "--dtm", tmp_path / "dtm_small.tif")
     write_geotiff(tmp_path / "dtm_nan.tif", np.full(small.data.shape, np.nan, np.float32), small.grid)
     assert "no valid elevation" in _bad(tmp_path, m, "--dtm", tmp_path / "dtm_nan.tif")  # it wrote NaN rasters
+    assert "--iterations 0:" in _bad(tmp_path, m, "--dtm", dtm, "--iterations", "0")  # each option by its name
+    assert "--tile-px 8:" in _bad(tmp_path, m, "--dtm", dtm, "--tile-px", "8")
+    assert "--sky 1.5:" in _bad(tmp_path, m, "--dtm", dtm, "--sky", "1.5")
     elsewhere = write_map(tmp_path, "elsewhere", img, Grid(grid.x0 + 5000.0, grid.y0, RES, grid.width, grid.height,
                                                               grid.crs), (30.0, 0.0))
     assert "different sites" in _bad(tmp_path, m, "--dtm", dtm, "--map", elsewhere)

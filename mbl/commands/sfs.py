@@ -30,9 +30,9 @@ def register(app: typer.Typer) -> None:
         shard: str = typer.Option(None, help="K/N: solve the K-th of N shares of the tiles (0-based), or 'auto' "
                                              "(SLURM / Kubernetes); the run that finds every tile done writes the outputs."),
         model: str = typer.Option(SfsConfig.model, help="Reflectance law: lambert or lommel_seeliger (unitless)."),
-        sky: float = typer.Option(SfsConfig.sky, help="Sky light as a fraction of a sun facing the surface (unitless, 0..1)."),
+        sky: float = typer.Option(SfsConfig.sky, help="Sky light as a fraction of a sun facing the surface (unitless, between 0 and 1 exclusive)."),
         iterations: int = typer.Option(SfsConfig.iterations, help="L-BFGS iterations per resolution level (count)."),
-        tile_px: int = typer.Option(SfsConfig.tile_px, help="Tile core size in map pixels (memory and time per tile scale with it)."),
+        tile_px: int = typer.Option(SfsConfig.tile_px, help="Tile core size in map pixels, at least 64 (memory and time per tile scale with it)."),
     ):
         """Shape from shading: refine the DTM from the map's shading, for relighting under a moved sun.
 
