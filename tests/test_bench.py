@@ -368,6 +368,18 @@ def test_sun_val_scores_every_matcher_on_the_same_windows_by_sun_change(sun_trip
     assert again["rows"] == res["rows"]
 
 
+def test_relief_signal_finds_the_query_in_its_own_map_window(sun_triplets):
+    """`mbl.bench.relief_signal`: frozen features of the query find their cells in a map window rendered
+    from the same ground far above chance; every input is scored in both map-sun bins."""
+    from mbl.bench.relief_signal import relief_signal
+
+    r = relief_signal(sun_triplets / "plain", split="all", max_pairs=8)
+    assert set(r["hit_rate"]) == {"map window", "DTM lit by the query's sun", "DTM lit from the opposite azimuth",
+                                  "DTM lit by three fixed lights"}
+    assert r["hit_rate"]["map window"]["all"] > 3 * r["chance"]
+    assert all(0.0 <= v <= 1.0 for bins in r["hit_rate"].values() for v in bins.values())
+
+
 def test_sun_val_refuses_triplets_without_suns_and_unmatched_relit_folders(sun_triplets, tmp_path):
     import shutil
 
