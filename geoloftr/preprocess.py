@@ -19,6 +19,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from martian_cli.errors import UserError
+
 
 def image_bits(image: np.ndarray) -> int:
     """The bit depth of a whole integer image: its dtype's, or fewer where its largest value says so
@@ -90,10 +92,14 @@ def declared_bits(meta: dict | None, dtype, data_max=None) -> int:
     """The bit depth a map declares (its sidecar's exposure block, as the renderer writes it), else the
     one its values fill (`data_max`: a callable giving the map's largest value, asked only then; a 16-bit
     file often holds 8- or 12-bit data), else its dtype's: the one intensity scale for every window of
-    that map."""
+    that map. A declaration its values exceed is refused (a sidecar left from another file would
+    saturate the whole map)."""
     bits = ((meta or {}).get("exposure") or {}).get("bits")
     full = 8 * np.dtype(dtype).itemsize if np.dtype(dtype).kind in "ui" else 8
     if isinstance(bits, int) and 1 <= bits <= full:
+        if data_max is not None and bits < full and float(data_max()) > 2**bits - 1:
+            raise UserError(f"the map's sidecar declares {bits}-bit data (exposure.bits) but the map holds values "
+                            f"up to {float(data_max()):g}; correct or remove exposure.bits")
         return int(bits)
     if data_max is not None and full > 8:
         peak = float(data_max())

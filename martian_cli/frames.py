@@ -291,6 +291,10 @@ def camera_from_dict(d: dict, where: str = "camera") -> PinholeCamera:
                         '"fx", "fy", "cx", "cy"}, or width, height, focal_mm, sensor_mm') from None
     if not (cam.fx > 0 and cam.fy > 0 and cam.width > 0 and cam.height > 0):
         raise UserError(f"{where}: focal lengths and image size must be positive")
+    # a principal point off the image is intrinsics of another image size (or in mm), not a shifted sensor
+    if not (-0.5 <= cam.cx <= cam.width - 0.5 and -0.5 <= cam.cy <= cam.height - 0.5):
+        raise UserError(f"{where}: principal point ({cam.cx:g}, {cam.cy:g}) px lies off the {cam.width}x{cam.height} "
+                        "image; intrinsics in pixels of this image size (often cx = (W-1)/2, cy = (H-1)/2)")
     return cam
 
 

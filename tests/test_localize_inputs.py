@@ -269,3 +269,14 @@ def test_a_broken_camera_json_is_one_line(tmp_path):
         load_camera(tmp_path / "cam.json", None)
     with pytest.raises(UserError, match="nope.json: no such file"):
         load_camera(tmp_path / "nope.json", None)
+
+
+@pytest.mark.parametrize("cx, cy", [(1590.5, 119.5), (159.5, -40.0)])
+def test_a_principal_point_off_the_image_is_refused(cx, cy):
+    """Found by probing: cx 1590.5 for a 320 px image localized to "uncertain pose" instead of naming it."""
+    from martian_cli.frames import camera_from_dict
+
+    d = {"model": "pinhole", "width": 320, "height": 240, "fx": 128.0, "fy": 128.0, "cx": cx, "cy": cy}
+    with pytest.raises(UserError, match=r"principal point .* lies off the 320x240 image"):
+        camera_from_dict(d)
+    camera_from_dict({**d, "cx": 159.5, "cy": 119.5})  # the image's centre is fine

@@ -9,6 +9,7 @@ from test_triplets import BASE, run_cli, write_fake_renders
 
 from geoloftr.preprocess import declared_bits, image_bits, normalize_depth, sample_depth, to_uint8
 from geoloftr.triplet_dataset import TripletDataset
+from martian_cli.errors import UserError
 from martian_cli.fileio import read_json, write_json
 from martian_cli.geotiff import read_geotiff, read_grid, write_geotiff
 from mbl.geometry import open_elevation
@@ -59,6 +60,9 @@ def test_bit_depth_of_a_whole_image_and_of_a_map():
     assert declared_bits(None, np.uint16, lambda: 4000.0) == 12
     assert declared_bits({"exposure": {"bits": 16}}, np.uint16, lambda: 1 / 0) == 16
     assert declared_bits(None, np.uint8, lambda: 1 / 0) == 8
+    assert declared_bits({"exposure": {"bits": 10}}, np.uint16, lambda: 1023.0) == 10
+    with pytest.raises(UserError, match="declares 8-bit data .* up to 40000"):  # a stale sidecar, found by probing
+        declared_bits({"exposure": {"bits": 8}}, np.uint16, lambda: 40000.0)
 
 
 def test_normalize_depth_divides_by_the_largest_and_zeroes_holes():
