@@ -203,6 +203,10 @@ def sfs_geotiff(map_path, dtm_path, out_path, *, maps=(), map_suns=None, config:
         for tile in mine:
             path = tiles_dir / f"tile_{tile.index:05d}.npz"
             if not file_is_whole(path):
+                done = _finished(outs, key)
+                if done is not None:  # a twin run of the same job finished meanwhile: leave no tiles behind
+                    _remove_tiles(tiles_dir)
+                    return done
                 ts, tc = time.perf_counter(), time.process_time()
                 result = _solve_file_tile(tile, map_paths, suns, dtm_path, dtm_grid, grid, config)
                 with atomic_path(path) as tmp, open(tmp, "wb") as fh:
@@ -245,10 +249,14 @@ def sfs_geotiff(map_path, dtm_path, out_path, *, maps=(), map_suns=None, config:
                    supported_fraction=float(np.isfinite(result.elevation).mean()),
                    confident_fraction=float((result.confidence > 0.5).mean()), seconds=time.perf_counter() - t0)
     write_json(outs["record"], {"kind": "sfs", "key": key, "config": asdict(config), **summary})
+    _remove_tiles(tiles_dir)
+    return summary
+
+
+def _remove_tiles(tiles_dir: Path) -> None:
     shutil.rmtree(tiles_dir, ignore_errors=True)
     with contextlib.suppress(OSError):  # other keys' tiles stay; a twin may have removed it already
         tiles_dir.parent.rmdir()
-    return summary
 
 
 def _finished(outs: dict[str, Path], key: str) -> dict | None:

@@ -209,6 +209,27 @@ def test_command_writes_outputs_resumes_and_shards(site, tmp_path):
     np.testing.assert_allclose(read_geotiff(tmp_path / "again.tif").data, z.data, atol=1e-4)
 
 
+def test_a_twin_that_finishes_first_leaves_no_tiles_behind(site, tmp_path, monkeypatch):
+    """Found by probing: a second run of the same job, started before the first finished, re-made a tiles
+    folder beside the finished outputs and said tiles were still to solve."""
+    import martian_cli.sfs_files as sfs_files
+
+    sun = (30.0, 270.0)
+    m = write_map(tmp_path, "map", render(site["truth"], site["albedo"], sun), site["grid"], sun)
+    out, fast = tmp_path / "refined.tif", ["--iterations", "2", "--tile-px", "128"]
+    assert invoke(m, "--dtm", site["folder"] / "dtm.tif", "--out", out, *fast).exit_code == 0
+    real, calls = sfs_files._finished, []
+
+    def started_before_the_twin_finished(outs, key):  # the twin's outputs appear after this run's start
+        calls.append(key)
+        return None if len(calls) == 1 else real(outs, key)
+
+    monkeypatch.setattr(sfs_files, "_finished", started_before_the_twin_finished)
+    late = invoke(m, "--dtm", site["folder"] / "dtm.tif", "--out", out, *fast)
+    assert late.exit_code == 0 and "already made" in late.output, late.output
+    assert not (tmp_path / "refined.tif.tiles").exists()
+
+
 def _bad(tmp_path, *args):
     out = tmp_path / "out" / "refined.tif"
     result = invoke(*args, "--out", out)
