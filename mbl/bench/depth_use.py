@@ -15,8 +15,6 @@ merged features (relative), on the same windows.
 
 from __future__ import annotations
 
-import argparse
-import sys
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -24,6 +22,8 @@ import numpy as np
 
 from martian_cli.errors import UserError
 from martian_cli.fileio import write_json
+
+from .triplet_study import run_study, study_parser
 
 
 def merger_shares(model, samples: list[dict]) -> dict:
@@ -104,18 +104,8 @@ def depth_use(checkpoint: Path, triplets: Path, split: str = "val", max_pairs: i
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("checkpoint", type=Path, help="our geoloftr checkpoint")
-    ap.add_argument("--triplets", type=Path, required=True, help="a triplets folder (relit for a relit model)")
-    ap.add_argument("--split", default="val", help="val (held out by query), train or all")
-    ap.add_argument("--max-pairs", type=int, default=48, help="score at most this many triplets, spread over the split")
-    ap.add_argument("--out", type=Path, help="write the result as JSON here")
-    args = ap.parse_args()
-    try:
-        result = depth_use(args.checkpoint, args.triplets, args.split, args.max_pairs)
-    except UserError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        raise SystemExit(2) from None
+    args = study_parser(__doc__, "our geoloftr checkpoint").parse_args()
+    result = run_study(depth_use, args.checkpoint, args.triplets, args.split, args.max_pairs)
     print(result["mergers"], result["gates"])
     if args.out:
         write_json(args.out, result)

@@ -13,12 +13,12 @@ well above it is a start that training can build on. Binned by map sun elevation
 
 from __future__ import annotations
 
-import argparse
-import sys
 from pathlib import Path
 
 from martian_cli.errors import UserError
 from martian_cli.fileio import write_json
+
+from .triplet_study import run_study, study_parser
 
 LOW_MAP_SUN_DEG = 5.0  # the bins: map sun at or below this elevation, and above
 
@@ -82,17 +82,8 @@ def relief_signal(triplets: Path, split: str = "val", max_pairs: int = 48) -> di
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--triplets", type=Path, required=True, help="a triplets folder (relit, for the relit models)")
-    ap.add_argument("--split", default="val", help="val (held out by query), train or all")
-    ap.add_argument("--max-pairs", type=int, default=48, help="at most this many triplets, spread over the split")
-    ap.add_argument("--out", type=Path, help="write the result as JSON here")
-    args = ap.parse_args()
-    try:
-        result = relief_signal(args.triplets, args.split, args.max_pairs)
-    except UserError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        raise SystemExit(2) from None
+    args = study_parser(__doc__).parse_args()
+    result = run_study(relief_signal, args.triplets, args.split, args.max_pairs)
     print(f"nearest neighbour within one cell ({result['pairs']} pairs; chance {100 * result['chance']:.1f}%):")
     for name, bins in result["hit_rate"].items():
         print(f"  {name}: " + ", ".join(f"{k} {100 * v:.1f}%" for k, v in sorted(bins.items())))
