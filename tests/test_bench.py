@@ -271,6 +271,17 @@ def test_speed_measures_both_models_beside_the_paper(tmp_path):
     assert json.loads((tmp_path / "speed.json").read_text())["grid_windows"] == 2
 
 
+def test_speed_times_a_depth_branch_lit_by_the_query_sun():
+    """bench speed gives the models a query sun, so a Geo-LoFTR `aliked-sunlit` is timed, not refused."""
+    import torch
+
+    from mbl.bench.speed import measure_model
+
+    m = measure_model("geoloftr", "aliked-sunlit", SpeedConfig(size=(64, 48), repeats=1, warmup=0,
+                                                               search_size_m=100.0), torch.device("cpu"), n_windows=1)
+    assert m["per_window"]["map_side"]["median_s"] > 0
+
+
 def test_bad_speed_input(tmp_path):
     r = runner.invoke(app, ["bench", "speed", "--configs", "huge", "--out", str(tmp_path)])
     assert r.exit_code == 2 and "unknown model config" in r.output

@@ -189,12 +189,13 @@ def measure_model(kind: str, config: str, cfg: SpeedConfig, device, n_windows: i
     win = torch.from_numpy(_texture(rng, h, w, 2.0))[None, None].to(device)
     dep = torch.from_numpy(_texture(rng, h, w, 12.0))[None, None].to(device)
     dep = dep / dep.max()
-    batch = {"image0": q, "image1": win, "depth1": dep}
+    sun = torch.tensor([[30.0, 135.0]], device=device)  # for a depth branch lit by the query's sun
+    batch = {"image0": q, "image1": win, "depth1": dep, "sun0": sun}
     r, wu = cfg.repeats, cfg.warmup
     with torch.inference_mode():
         forward = clock.run(lambda: model(batch), r, wu)
         query = clock.run(lambda: model.encode_query(q), r, wu)
-        map_side = clock.run(lambda: model.encode_map(win, dep), r, wu)
+        map_side = clock.run(lambda: model.encode_map(win, dep, sun=sun), r, wu)
         qf, mf = query["_out"], map_side["_out"]
         joint = clock.run(lambda: model.match(qf, mf), r, wu)
         matches = int(forward["_out"]["mkpts0"].shape[0])
@@ -205,7 +206,7 @@ def measure_model(kind: str, config: str, cfg: SpeedConfig, device, n_windows: i
             def cold():
                 f = model.encode_query(q)
                 for _ in range(n_windows):
-                    model.match(f, model.encode_map(win, dep))
+                    model.match(f, model.encode_map(win, dep, sun=sun))
 
             def cached():
                 f = model.encode_query(q)
