@@ -459,3 +459,14 @@ def test_depth_use_measures_what_the_mergers_take_from_the_depth(tmp_path):
     save_checkpoint(tmp_path / "loftr.pt", build_model("loftr", get_config("tiny")), "tiny")
     with pytest.raises(UserError, match="no depth input"):
         depth_use(tmp_path / "loftr.pt", tmp_path / "no-triplets")
+
+
+def test_a_summary_names_the_weights_a_run_chose():
+    """The "Made by" line reproduces the shipped weights only; a run with --weights says which it took."""
+    from mbl.bench.report import _weights_lines
+    from mbl.matchers import shipped_weights
+
+    rows = [{"matcher": "geoloftr+relight", "weights": "runs/geo/best.pt"}, {"matcher": "sift", "weights": None}]
+    rows += [{"matcher": "loftr", "weights": str(w)} for w in shipped_weights()]
+    assert _weights_lines(rows) == ["- Weights (`--weights`): geoloftr+relight: runs/geo/best.pt."]
+    assert _weights_lines(rows[1:]) == []

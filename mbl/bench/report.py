@@ -148,6 +148,19 @@ def _at_a_glance(rows, exp: Experiment, matchers) -> list[str]:
     return lines + [""]
 
 
+def _weights_lines(rows) -> list[str]:
+    """The checkpoints the learned matchers ran with, when a run chose them (`--weights`): the command
+    line alone would reproduce the shipped ones."""
+    from mbl.matchers import shipped_weights
+
+    shipped = {str(Path(w).resolve()) for w in shipped_weights()}
+    chosen = sorted({(r["matcher"], r["weights"]) for r in rows if r.get("weights")
+                     and str(Path(r["weights"]).resolve()) not in shipped})
+    if not chosen:
+        return []
+    return ["- Weights (`--weights`): " + "; ".join(f"{m}: {w}" for m, w in chosen) + "."]
+
+
 def _summary(folder: Path, rows, exp: Experiment, configs, matchers, bins, plots, expected) -> str:
     cfg = configs[0]
     p = cfg["protocol"]
@@ -171,6 +184,7 @@ def _summary(folder: Path, rows, exp: Experiment, configs, matchers, bins, plots
         *(["- NAME+relight: NAME on the map relit from its render sun to the query's from the product DTM "
            "(`localize --relight`, docs/relight.md); the paper has no such baseline."]
           if any(RELIGHT_SUFFIX in m for m in matchers) else []),
+        *_weights_lines(rows),
         *([f"- NAME+tilt: PnP given the camera's attitude as an IMU measures it (the true pitch and roll plus "
            f"{p.get('tilt_noise_deg', '?')} deg of noise per axis, 1 sigma; `localize --tilt-prior`); the paper's PnP "
            "has no attitude."] if any(m.endswith(TILT_SUFFIX) for m in matchers) else []),
