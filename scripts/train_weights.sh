@@ -133,9 +133,12 @@ if [ "$STAGE" = sunlit ]; then  # Geo-LoFTR from the tuned relit LoFTR whose dep
 fi
 if want ship; then  # model only: the stage-2 pair at its step 300 (stage 3 did not beat it: docs/models.md), and
   # for map windows relit to the query's sun the tuned pair at its best validation (step 200 of both; after
-  # `relit` and `tuned`), else the relit pair
+  # `relit` and `tuned`), else the relit pair; the Geo-LoFTR of `sunlit` where it was trained
   relit_geo=geoloftr-relit/last relit_loftr=loftr-relit/last
   [ -f "$R/geoloftr-tuned/best.pt" ] && [ -f "$R/loftr-tuned/best.pt" ] && relit_geo=geoloftr-tuned/best relit_loftr=loftr-tuned/best
+  # session 13: the relit Geo-LoFTR is the one whose depth branch is lit by the query's sun (after `sunlit`: it
+  # localized 36 of 40 on the benchmark's sun-az offsets against the tuned one's 29); the LoFTR stays the tuned one
+  [ -f "$R/geoloftr-sunlit/last.pt" ] && relit_geo=geoloftr-sunlit/last
   for ship in "geoloftr-ft/step300 geoloftr_aliked plain" "loftr-ft/step300 loftr_aliked plain" \
               "$relit_geo geoloftr_aliked_relit relit" "$relit_loftr loftr_aliked_relit relit"; do
     read -r run name input <<< "$ship"
