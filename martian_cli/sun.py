@@ -103,7 +103,8 @@ def check_sun(sun, what: str) -> tuple[float, float]:
     if not (math.isfinite(el) and math.isfinite(az)):
         raise UserError(f"{what} ({el}, {az}) must be finite degrees")
     if not 0.0 < el <= 90.0:
-        raise UserError(f"{what} elevation {el} deg is outside (0, 90]: the sun must be above the horizon")
+        why = "the zenith is 90" if el > 90.0 else "the sun must be above the horizon"
+        raise UserError(f"{what} elevation {el} deg is outside (0, 90]: {why}")
     return el, az % 360.0
 
 

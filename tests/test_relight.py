@@ -236,7 +236,7 @@ def test_no_data_in_a_float_map_leaves_the_rest_relit_as_without_it(case):
 
 @pytest.mark.parametrize("change, message", [
     ({"map_sun": (0.0, 10.0)}, "above the horizon"),
-    ({"target_sun": (95.0, 10.0)}, "above the horizon"),
+    ({"target_sun": (95.0, 10.0)}, "the zenith is 90"),
     ({"target_sun": (30.0,)}, "two numbers"),
     ({"dtm_on_map_grid": np.zeros((4, 4), np.float32)}, "not on the map's grid"),
     ({"dtm_on_map_grid": "all NaN"}, "no valid elevation"),
@@ -343,7 +343,7 @@ def _shifted_dtm(files, dx=0.0, lon0=None):
     ("dtm in another CRS", ["--dtm", "crs"], "another CRS"),
     ("dtm not covering", ["--dtm", "shifted"], "does not cover the map"),
     ("sun below the horizon", ["--query-sun", "-5,100"], "above the horizon"),
-    ("sun past the zenith", ["--query-sun", "95,100"], "above the horizon"),
+    ("sun past the zenith", ["--query-sun", "95,100"], "the zenith is 90"),
     ("night-time LMST", ["--query-sun", None, "--date", "2031-05-10", "--lmst", "23:00"], "below the horizon"),
     ("no map sun", ["--map-sun", None], "no acquisition sun"),
     ("malformed sun", ["--query-sun", "40"], "comma-separated"),

@@ -84,7 +84,8 @@ def parse_size(text: str, option: str, multiple: int = 1) -> tuple[int, int]:
     except ValueError:
         raise UserError(f"{option} {text!r}: expected WIDTHxHEIGHT in pixels, e.g. 640x480") from None
     if w <= 0 or h <= 0 or w % multiple or h % multiple:
-        raise UserError(f"{option} {text!r}: width and height must be positive multiples of {multiple}")
+        whole = f"multiples of {multiple}" if multiple > 1 else "numbers"
+        raise UserError(f"{option} {text!r}: width and height must be positive {whole} of pixels")
     return w, h
 
 
