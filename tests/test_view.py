@@ -96,3 +96,23 @@ def test_a_pose_the_second_look_cannot_find_again_is_refused(scene, monkeypatch)
     monkeypatch.setattr(loc, "second_look", lambda *a, **k: View(None, 5, 3, np.zeros((0, 3)), np.zeros((0, 2))))
     r = localize(scene.query, scene.map, dtm=scene.dtm, matcher="sift")
     assert r["status"] == "ok" and r["second_look"]["used"] is False
+
+
+@pytest.mark.parametrize("yaw", [0.0, 30.0, 200.0])
+def test_the_views_up_heading_turns_a_sun_into_the_views_frame(yaw):
+    """The view is in the prepared query's frame: a depth branch lit by the query's sun must see that sun
+    turned by where the view's up points (the pose's heading, and the preparation's rotation)."""
+    from types import SimpleNamespace
+
+    from martian_cli.frames import MARTIAN_CAMERA, rotation_from_ypr
+    from mbl.geometry import PnPResult
+    from mbl.localize.view import view_up_heading_deg
+
+    def off(a, b):  # degrees apart on the circle
+        return abs((a - b + 180.0) % 360.0 - 180.0)
+
+    pose = PnPResult(True, R_world_from_cam=rotation_from_ypr(yaw, 3.0), center_world=np.zeros(3))  # tilted
+    as_taken = SimpleNamespace(A_inv=np.eye(3))
+    assert off(view_up_heading_deg(pose, MARTIAN_CAMERA, as_taken), yaw) < 0.1
+    turned = SimpleNamespace(A_inv=np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]))  # up = the right
+    assert off(view_up_heading_deg(pose, MARTIAN_CAMERA, turned), yaw + 90.0) < 0.1

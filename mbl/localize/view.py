@@ -57,6 +57,14 @@ class View:
         return d
 
 
+def view_up_heading_deg(pnp: PnPResult, cam: PinholeCamera, query: PreparedQuery) -> float:
+    """The compass heading of the prepared query's up (its -v axis) on the ground, seen from `pnp` at the
+    image centre: where the view's up points, so a sun's azimuth can be turned into the view's frame."""
+    d = query.A_inv[:2, :2] @ np.array([0.0, -1.0])  # prepared up, in original query pixels
+    ray = np.asarray(pnp.R_world_from_cam) @ np.array([d[0] / cam.fx, d[1] / cam.fy, 0.0])
+    return float(np.degrees(np.arctan2(ray[0], ray[1])) % 360.0)
+
+
 def second_look(pnp: PnPResult, ground_z: float, m: Matcher, map_path, relit: np.ndarray | None, box: PixelBox,
                 grid: Grid, elevation: Elevation, intensity, query: PreparedQuery, cam: PinholeCamera,
                 cfg: LocalizeConfig, gravity_cam: np.ndarray | None) -> View:
@@ -84,10 +92,17 @@ def second_look(pnp: PnPResult, ground_z: float, m: Matcher, map_path, relit: np
     if m.uses_depth:
         depth = window_depth(np.where(bad, np.nanmedian(view_z[~bad]) if (~bad).any() else 0.0, view_z),
                              elevation.z_top, w, h)
-    if query.features is not None:
-        mt = m.match_windows(query.features, m.encode_windows([view], [depth]))[0]
-    else:
-        mt = m.match(query.image, view, depth)
+    sun = m.query_sun if m.needs_sun else None
+    if sun is not None:  # the view is in the query's frame, not north-up: the sun as its relief must see it
+        m.set_query_sun((sun[0], (sun[1] - view_up_heading_deg(pnp, cam, query)) % 360.0))
+    try:
+        if query.features is not None:
+            mt = m.match_windows(query.features, m.encode_windows([view], [depth]))[0]
+        else:
+            mt = m.match(query.image, view, depth)
+    finally:
+        if sun is not None:
+            m.set_query_sun(sun)
     near = np.linalg.norm(mt.kpts_query - mt.kpts_window, axis=1) <= cfg.view_radius_px
     kw = mt.kpts_window[near]
     c, r = sample_pixels(col, kw[:, 0], kw[:, 1]), sample_pixels(row, kw[:, 0], kw[:, 1])
