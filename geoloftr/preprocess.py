@@ -97,9 +97,10 @@ def declared_bits(meta: dict | None, dtype, data_max=None) -> int:
     bits = ((meta or {}).get("exposure") or {}).get("bits")
     full = 8 * np.dtype(dtype).itemsize if np.dtype(dtype).kind in "ui" else 8
     if isinstance(bits, int) and 1 <= bits <= full:
-        if data_max is not None and bits < full and float(data_max()) > 2**bits - 1:
+        peak = float(data_max()) if data_max is not None and bits < full else None
+        if peak is not None and peak > 2**bits - 1:
             raise UserError(f"the map's sidecar declares {bits}-bit data (exposure.bits) but the map holds values "
-                            f"up to {float(data_max()):g}; correct or remove exposure.bits")
+                            f"up to {peak:g}; correct or remove exposure.bits")
         return int(bits)
     if data_max is not None and full > 8:
         peak = float(data_max())

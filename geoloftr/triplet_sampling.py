@@ -20,8 +20,8 @@ import numpy as np
 from martian_cli.errors import UserError
 from martian_cli.frames import PinholeCamera
 from martian_cli.geotiff import read_geotiff
-from martian_cli.relight import relight as relight_image
 from martian_cli.relight_config import RelightConfig
+from martian_cli.relight_files import relight_map
 
 from .preprocess import image_bits, normalize_depth, resize_image, sample_depth, to_uint8
 from .triplet_geometry import footprint_polygon, overlap_fraction, polygon_area, quantize_depth, scaled_camera
@@ -113,7 +113,7 @@ def window_image(m: MapRender, window, relight_to: tuple[float, float] | None = 
     c1, r1 = min(m.grid.width, col0 + w_px + pad), min(m.grid.height, row0 + h_px + pad)
     area = (c0, r0, c1 - c0, r1 - r0)
     elevation = m.z_top - map_depth(m, area).astype(np.float32)
-    relit, _ = relight_image(read_geotiff(m.image_path, area).data, elevation, m.grid.res, m.sun, relight_to, cfg)
+    relit, _, _ = relight_map(m.image_path, area, elevation, m.grid.res, m.sun, relight_to, cfg)
     return relit[row0 - r0:row0 - r0 + h_px, col0 - c0:col0 - c0 + w_px]
 
 

@@ -124,19 +124,32 @@ def read_grid(path: str | os.PathLike) -> Grid:
         raise UserError(f"{path}: not a readable TIFF ({exc})") from None
 
 
-def read_nodata(path: str | os.PathLike) -> float | None:
-    """The GDAL no-data value a GeoTIFF declares (a number; NaN for floats' "nan"), or None."""
-    path = check_file(path, "a GeoTIFF file")
-    try:
-        with tifffile.TiffFile(path) as tif:
-            tags = tif.pages[0].tags
-            text = str(tags[TAG_GDAL_NODATA].value).strip() if TAG_GDAL_NODATA in tags else ""
-    except tifffile.TiffFileError as exc:
-        raise UserError(f"{path}: not a readable TIFF ({exc})") from None
+def _nodata_of(tags) -> float | None:
+    """The GDAL no-data value the tags declare (NaN for "nan"), or None (none, or not a number)."""
+    text = str(tags[TAG_GDAL_NODATA].value).strip() if TAG_GDAL_NODATA in tags else ""
     try:
         return float(text) if text else None
     except ValueError:
         return None
+
+
+def read_nodata(path: str | os.PathLike) -> float | None:
+    """The GDAL no-data value a GeoTIFF declares (`_nodata_of`), without reading its pixels."""
+    path = check_file(path, "a GeoTIFF file")
+    try:
+        with tifffile.TiffFile(path) as tif:
+            return _nodata_of(tif.pages[0].tags)
+    except tifffile.TiffFileError as exc:
+        raise UserError(f"{path}: not a readable TIFF ({exc})") from None
+
+
+def integer_valid(path: str | os.PathLike, data: np.ndarray) -> np.ndarray | None:
+    """Where integer pixels read from `path` (the whole raster or a window) are not its declared no-data
+    value; None when nothing is no-data that way (floats carry theirs as NaN)."""
+    if np.asarray(data).dtype.kind not in "ui":
+        return None
+    nd = read_nodata(path)
+    return None if nd is None or not math.isfinite(nd) else np.asarray(data) != nd
 
 
 def read_dtype(path: str | os.PathLike) -> np.dtype:
@@ -313,15 +326,14 @@ def read_geotiff(path: str | os.PathLike, window: tuple[int, int, int, int] | No
             # a truncated file (short read, mmap past the end) or a damaged compressed tile
             raise UserError(f"{path}: corrupt or truncated GeoTIFF ({type(exc).__name__}: {exc}); re-create or "
                             "re-download the file") from None
-        nodata = page.tags[TAG_GDAL_NODATA].value if TAG_GDAL_NODATA in page.tags else None
+        nd = _nodata_of(page.tags)
     if data.ndim == 3:  # multi-sample: keep the first band
         data = data[..., 0]
-    if data.dtype.kind == "f" or elevation or (nodata not in (None, "", "nan") and data.dtype.kind != "u"):
+    declared = nd is not None and math.isfinite(nd)
+    if data.dtype.kind == "f" or elevation or (declared and data.dtype.kind != "u"):
         data = data.astype(np.float32)
-        if nodata not in (None, "", "nan"):
-            nd = float(nodata)
-            if math.isfinite(nd):
-                data[data == np.float32(nd)] = np.nan
+        if declared:
+            data[data == np.float32(nd)] = np.nan
     return Raster(data, grid.window(c0, r0, w, h))
 
 

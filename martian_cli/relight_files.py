@@ -12,12 +12,23 @@ import numpy as np
 
 from .errors import UserError
 from .fileio import check_outputs, check_writable
-from .geotiff import read_dtm_cover, read_geotiff, read_grid, read_nodata, write_geotiff
+from .geotiff import integer_valid, read_dtm_cover, read_geotiff, read_grid, read_nodata, write_geotiff
 from .map_sun import required_map_sun
 from .relight import relight
 from .relight_config import RelightConfig
 from .site import resample_to
 from .sun import check_sun, daytime_sun
+
+
+def relight_map(map_path, window, dtm_on_window, res_m: float, map_sun, target_sun, config: RelightConfig):
+    """`relight` of a map GeoTIFF's pixels (`window`: col0, row0, w, h; None: all of it) with the DTM on
+    that window: (relit, confidence, valid). An integer map's declared no-data (a collar, a gap) enters
+    no fit and comes back 0 with confidence 0; `valid` marks the rest (None: no such no-data). One reader
+    for `relight`, `localize --relight` and `make-triplets --relight`, so they relight alike."""
+    image = read_geotiff(map_path, window).data
+    valid = integer_valid(map_path, image)
+    relit, conf = relight(image, dtm_on_window, res_m, map_sun, target_sun, config, valid=valid)
+    return relit, conf, valid
 
 
 def relight_geotiff(map_path: str | os.PathLike, dtm_path: str | os.PathLike, out_path: str | os.PathLike,
@@ -63,13 +74,10 @@ def relight_geotiff(map_path: str | os.PathLike, dtm_path: str | os.PathLike, ou
         when = {"utc": sun.when["utc"], "lmst": sun.when["lmst"], "lat_deg": lat, "lon_east_deg": lon}
     target_sun = check_sun(target_sun, "query sun")
 
-    image = read_geotiff(map_path)
     dtm = resample_to(read_geotiff(dtm_path, window, elevation=True), grid)
-    # an integer map's no-data (a collar, a gap) stays no-data: out of every fit, written back as it was
-    nodata = read_nodata(map_path) if image.data.dtype.kind in "ui" else None
-    valid = None if nodata is None else image.data != nodata
-    relit, conf = relight(image.data, dtm, grid.res, map_sun, target_sun, config, valid=valid)
-    if valid is not None:
+    relit, conf, valid = relight_map(map_path, None, dtm, grid.res, map_sun, target_sun, config)
+    nodata = None if valid is None else read_nodata(map_path)
+    if valid is not None:  # written back as it was, tagged
         top = np.iinfo(relit.dtype).max
         clash = valid & (relit == nodata)  # a relit pixel may not read as no-data
         relit[clash] = nodata + 1 if nodata < top else nodata - 1

@@ -465,3 +465,23 @@ def test_cli_keeps_an_integer_maps_no_data(files, baked_site, nodata):
     assert not (relit[~collar] == nodata).any()
     far = slice(data.shape[0] // 2, None)  # away from the collar, where its fill cannot reach
     assert np.corrcoef(relit[far].ravel(), whole[far].ravel())[0, 1] > 0.95
+
+
+def test_localize_and_triplets_relight_a_window_with_no_data_as_the_command_does(files, baked_site):
+    """`relight_map` is the one reader `localize --relight` and `make-triplets --relight` share with
+    `relight`: a window's integer no-data stays out (0, confidence 0) there too."""
+    from martian_cli.relight_files import relight_map
+
+    ortho = baked_site.ortho()
+    data = np.clip(ortho.data, 1, 254)
+    data[:40] = 0
+    write_geotiff(files / "collar.tif", data, ortho.grid, nodata=0)
+    window = (10, 20, 100, 60)  # rows 20-80: half of it in the collar
+    g = ortho.grid.window(*window)
+    dtm = resample_to(read_geotiff(files / "dtm.tif", elevation=True), g)
+    relit, conf, valid = relight_map(files / "collar.tif", window, dtm, g.res, (20.0, 45.0), (40.0, 225.0),
+                                     RelightConfig())
+    assert valid is not None and not valid[:20].any() and valid[20:].all()
+    assert (relit[:20] == 0).all() and (conf[:20] == 0).all() and (relit[20:] > 0).mean() > 0.9
+    plain = relight_map(files / "map.tif", window, dtm, g.res, (20.0, 45.0), (40.0, 225.0), RelightConfig())
+    assert plain[2] is None  # no no-data declared: nothing masked

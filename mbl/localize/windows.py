@@ -4,6 +4,7 @@ query and back-projected through the map grid and elevation."""
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -14,7 +15,7 @@ from geoloftr.preprocess import declared_bits, float_white, to_uint8, window_dep
 from martian_cli.frames import Grid, PinholeCamera
 from martian_cli.geotiff import read_dtype, read_geotiff, sample_max
 from martian_cli.progress import progress_bar
-from martian_cli.relight import relight as relight_image
+from martian_cli.relight_files import relight_map
 
 from ..cache import FeatureCache, key_hash, relit_key
 from ..geometry import Elevation, backproject_map, map_sidecar
@@ -71,8 +72,8 @@ def relit_area(map_path: Path, grid: Grid, box: PixelBox, elevation: Elevation, 
         cached = wc.store.get_relit(wc.relit_key)
         if cached is not None and cached.shape == g.shape:
             return cached, True
-    image = read_geotiff(map_path, box.origin_size()).data
-    relit, _ = relight_image(image, elevation.window(g), grid.res, suns.map_sun, suns.query_sun, cfg.relight_config)
+    relit, _, _ = relight_map(map_path, box.origin_size(), elevation.window(g), grid.res, suns.map_sun,
+                              suns.query_sun, cfg.relight_config)
     if wc.store is not None:
         wc.store.put_relit(wc.relit_key, relit, g)
     return relit, False
@@ -92,8 +93,9 @@ def map_reader(map_path: Path, relit: np.ndarray | None = None, box: PixelBox | 
 def map_intensity(map_path: Path) -> tuple[int, float | None]:
     """The map's one intensity scale, as `to_uint8` takes it: (declared or filled bit depth, a float map's white)."""
     dtype = read_dtype(map_path)
-    bits = declared_bits(map_sidecar(map_path), dtype, lambda: sample_max(map_path))
-    return bits, float_white(sample_max(map_path)) if np.dtype(dtype).kind == "f" else None
+    peak = functools.cache(lambda: sample_max(map_path))  # read once, and only where a scale needs it
+    bits = declared_bits(map_sidecar(map_path), dtype, peak)
+    return bits, float_white(peak()) if np.dtype(dtype).kind == "f" else None
 
 
 def window_counts(total: int) -> dict:
