@@ -155,11 +155,8 @@ class LoftrMatcher(Matcher):
     def encode_windows(self, images: list[np.ndarray], depths: list[np.ndarray | None]) -> list[Features]:
         if self.uses_depth and any(d is None for d in depths):
             raise UserError("geoloftr needs each map window's depth; give the map's elevation (--dtm or _depth.tif)")
-        sun = None
-        if self.needs_sun:
-            if self.query_sun is None:
-                raise UserError(f"{self.weights}: this Geo-LoFTR shades the DTM by the query's sun; run with "
-                                "--relight and the query's sun (--query-sun EL,AZ or the query's metadata)")
+        sun = None  # without one, a depth branch lit by it refuses (geoloftr.backbone.ReliefBackbone)
+        if self.needs_sun and self.query_sun is not None:
             sun = self._torch.tensor([self.query_sun] * len(images), dtype=self._torch.float32, device=self.device)
         x, d, mask = self._pad(images, depths if self.uses_depth else None)
         with self._torch.inference_mode():
