@@ -41,8 +41,8 @@ ALIKED_FINE_OFFSET_PX, ALIKED_COARSE_OFFSET_PX = 0.5, 3.5
 # takes RGB, so each channel is lit from another side and every slope shows in one of them.
 RELIEF_LIGHT_AZ_DEG, RELIEF_LIGHT_EL_DEG = (0.0, 120.0, 240.0), 45.0
 RELIEF_TYPICAL_SLOPE = 0.5  # a window's RMS gradient is drawn as this slope (about 27 deg)
-# The sun-lit relief draws it at the slope a product DTM has: RMS 0.16-0.24 over 160 m tiles of the
-# training sites' 1 m DTMs (median 0.18), so a low sun shades it as it shades the ground
+# The sun-lit relief draws it at the slope a product DTM has: RMS 0.16-0.24 (5-95%) over 160 m tiles of
+# training site 1's 1 m DTM (median 0.18), so a low sun shades it as it shades the ground
 SUNLIT_TYPICAL_SLOPE = 0.18
 
 
