@@ -47,8 +47,9 @@ from .sun import check_sun
 TILE = 1024  # map-side tiles (plus a halo) bound the memory of the fine-grid steps
 # Bumped whenever the same inputs and settings relight to other pixels, so caches of relit areas
 # (mbl.cache.relit_key) are not served from an older algorithm. 2: map shadows no longer moved a pixel.
-# 3: a float map's no-data is filled before the fits (integer maps relight as in 2).
-ALGORITHM_VERSION = 3
+# 3: a float map's no-data is filled before the fits (integer maps relight as in 2). 4: an integer map's
+# GDAL no-data value is kept out of the fits too.
+ALGORITHM_VERSION = 4
 
 
 def relight(map_img: np.ndarray, dtm_on_map_grid: np.ndarray, res_m: float, map_sun, target_sun,

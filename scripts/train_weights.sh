@@ -5,7 +5,7 @@
 #   continued with the ALIKED blocks trained, oracle: the tuned Geo-LoFTR with true-surface depth, ungated: it
 #   continued with depth-only windows past the gates, relief: a Geo-LoFTR from the tuned LoFTR whose depth
 #   branch is pretrained (docs/models.md), sunlit: the same with the DTM shaded by the query's sun, beside its
-#   LoFTR twin continued the same way
+#   LoFTR twin continued the same way; sunlit-plain: that pair on the map windows as they are, from the plain LoFTR
 # Override from the environment: OUT (work folder), JOBS (parallel shards, default 2), STEPS (stage 3).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -119,15 +119,22 @@ if [ "$STAGE" = relief ]; then  # Geo-LoFTR from the tuned LoFTR with a pretrain
     --steps "$STEPS" --lr 1e-4 --backbone-lr-scale 0.3 --geo-lr-scale 10 --gate-lr 0.01 --warmup 10 \
     --map-image-dropout 0.5 --ungated-dropout --val-every 50 --ckpt-every 25
 fi
-if [ "$STAGE" = sunlit ]; then  # Geo-LoFTR from the tuned relit LoFTR whose depth branch sees the DTM shaded by
-  # the query's sun (config aliked-sunlit: what the query shows of the shape), half its windows by depth alone past
-  # the gates; beside it the LoFTR twin, the same start, data, schedule and seed (session 13, docs/models.md).
-  # The start: the tuned run's best checkpoint, else the shipped relit LoFTR (the same weights, model only)
-  init=$R/loftr-tuned/best.pt; [ -f "$init" ] || init=geoloftr/weights/loftr_aliked_relit.pt
-  OUT_T=$OUT/triplets-relit train geoloftr aliked-sunlit "$R/geoloftr-sunlit" --init "$init" --steps "$STEPS" \
+if [ "$STAGE" = sunlit ] || [ "$STAGE" = sunlit-plain ]; then  # Geo-LoFTR from a LoFTR whose depth branch sees the
+  # DTM shaded by the query's sun (config aliked-sunlit: what the query shows of the shape), half its windows by depth
+  # alone past the gates; beside it the LoFTR twin, the same start, data, schedule and seed (docs/models.md).
+  # sunlit (session 13): on relit windows, from the tuned relit LoFTR (its run's best, else the shipped weights);
+  # sunlit-plain (session 14): the paper's ablation, on the map windows as they are, from the plain LoFTR
+  if [ "$STAGE" = sunlit ]; then
+    T=$OUT/triplets-relit geo=geoloftr-sunlit twin=loftr-sunlit-twin
+    init=$R/loftr-tuned/best.pt; [ -f "$init" ] || init=geoloftr/weights/loftr_aliked_relit.pt
+  else
+    T=$OUT/triplets geo=geoloftr-sunlit-plain twin=loftr-sunlit-plain-twin
+    init=$R/loftr-ft/step300.pt; [ -f "$init" ] || init=geoloftr/weights/loftr_aliked.pt
+  fi
+  OUT_T=$T train geoloftr aliked-sunlit "$R/$geo" --init "$init" --steps "$STEPS" \
     --lr 1e-4 --backbone-lr-scale 0.3 --geo-lr-scale 10 --gate-lr 0.01 --warmup 10 --map-image-dropout 0.5 \
     --ungated-dropout --val-every 50 --ckpt-every 25 &
-  OUT_T=$OUT/triplets-relit train loftr aliked-tuned "$R/loftr-sunlit-twin" --init "$init" --steps "$STEPS" \
+  OUT_T=$T train loftr aliked-tuned "$R/$twin" --init "$init" --steps "$STEPS" \
     --lr 1e-4 --backbone-lr-scale 0.3 --warmup 10 --val-every 50 --ckpt-every 25 &
   wait
 fi

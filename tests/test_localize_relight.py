@@ -241,28 +241,37 @@ def test_a_learned_matcher_on_relit_windows_takes_the_weights_trained_on_them(li
 
 def test_sunlit_geoloftr_weights_need_the_query_sun_and_key_the_cache_by_it(lit, tmp_path):
     """Weights whose depth branch shades the DTM by the query's sun (config aliked-sunlit) are refused
-    without --relight (one line, exit 2, nothing written), and with it run on that sun, which names
-    their cached window features."""
+    when no sun is known (one line, exit 2, nothing written); given one, they run on it, relit or not,
+    the result records it, and it names their cached window features."""
     from geoloftr.checkpoints import save_checkpoint
     from geoloftr.config import get_config
     from geoloftr.model import build_model
 
     weights = tmp_path / "sunlit.pt"
     save_checkpoint(weights, build_model("geoloftr", get_config("aliked-sunlit")).eval(), "aliked-sunlit",
-                    {"map_input": "relit"})
+                    {"map_input": "plain"})
     out, cache = tmp_path / "pose.json", tmp_path / "cache"
     args = ["localize", str(lit.query), "--map", str(lit.map), "--dtm", str(lit.dtm), "--matcher", "geoloftr",
             "--weights", str(weights), "--out", str(out), "--cache", str(cache)]
     res = runner.invoke(app, args)
-    assert res.exit_code == 2 and "add --relight" in res.output and "Traceback" not in res.output, res.output
+    message = res.output.strip()
+    assert res.exit_code == 2 and "\n" not in message and "Traceback" not in message, res.output
+    assert "shade the DTM by the flight's sun" in message and "--query-sun EL,AZ" in message, message
     assert not out.exists() and not cache.exists()
     from mbl.localize import LocalizeConfig
 
     cfg = LocalizeConfig(search_size_m=40.0)  # one window: this is about the sun reaching the model
     suns = (QUERY_SUN, (QUERY_SUN[0], (QUERY_SUN[1] + 180.0) % 360.0))
-    for sun in suns:
+    for sun, relight in zip(suns, (False, True), strict=True):
         result = localize(lit.query, lit.map, dtm=lit.dtm, matcher="geoloftr", weights=weights, config=cfg,
-                          yaw_prior_deg=20.0, prior=tuple(lit.C[:2]), relight=True, query_sun=sun, cache=cache)
-        assert result["relight"]["query_sun"]["azimuth_deg"] == pytest.approx(sun[1])
+                          yaw_prior_deg=20.0, prior=tuple(lit.C[:2]), relight=relight, query_sun=sun, cache=cache)
+        used = result["matcher_sun"]
+        assert (used["elevation_deg"], used["azimuth_deg"]) == pytest.approx(sun) and used["source"] == "given"
+        assert result["relight"]["enabled"] is relight
+    # from the query's render JSON, as the renderer writes it
+    result = localize(lit.query_with_sun, lit.map, dtm=lit.dtm, matcher="geoloftr", weights=weights, config=cfg,
+                      yaw_prior_deg=20.0, prior=tuple(lit.C[:2]))
+    assert result["matcher_sun"]["source"].startswith("query render json")
     identities = {read_json(k)["matcher"] for k in cache.rglob("key.json")}
     assert {i.rsplit(":sun", 1)[1] for i in identities} == {f"{el:g},{az:g}" for el, az in suns}
+

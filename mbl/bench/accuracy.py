@@ -349,10 +349,11 @@ def _localize_units(exp: Experiment, units, variants: list[Variant], renders: Be
                 cache_for = key
             qpath = renders.query_path(c.query_sun, i)
             meta = read_json(sidecar_of(qpath))
-            suns = {}
-            if v.relight:  # the render suns, as the flight and the map's metadata would give them
-                suns = dict(relight=True, map_sun=(c.map_sun.elevation_deg, c.map_sun.azimuth_deg),
-                            query_sun=(c.query_sun.elevation_deg, c.query_sun.azimuth_deg))
+            suns = {}  # the render suns, as the flight and the map's metadata would give them
+            if v.relight or v.matcher.needs_sun:
+                suns["query_sun"] = (c.query_sun.elevation_deg, c.query_sun.azimuth_deg)
+            if v.relight:
+                suns.update(relight=True, map_sun=(c.map_sun.elevation_deg, c.map_sun.azimuth_deg))
             dtm = renders.refined_dtm(c.map_sun) if v.sfs else None  # else the map's product depth
             tilt = imu_tilt(meta, c, i, lcfg.tilt_prior_sigma_deg) if v.tilt else None
             result = localize(qpath, renders.map_path(c.map_sun), dtm=dtm, prior=tuple(meta["center_world"][:2]),

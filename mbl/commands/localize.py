@@ -78,17 +78,20 @@ def register(app: typer.Typer) -> None:
         map_sun: Optional[str] = typer.Option(None, "--map-sun", help="With --relight: the map's sun EL,AZ in degrees "
                                               "(elevation above the horizon, azimuth clockwise from north); default: "
                                               "the map's metadata (NAME.json, site.json baked_sun, a HiRISE .LBL)."),
-        query_sun: Optional[str] = typer.Option(None, "--query-sun", help="With --relight: the flight's sun EL,AZ in "
-                                                "degrees (elevation, azimuth clockwise from north); default: from "
-                                                "--utc or --date/--lmst, else the sun block of QUERY.json."),
+        query_sun: Optional[str] = typer.Option(None, "--query-sun", help="With --relight, or for Geo-LoFTR weights "
+                                                "that shade the DTM by it: the flight's sun EL,AZ in degrees "
+                                                "(elevation, azimuth clockwise from north); default: from --utc or "
+                                                "--date/--lmst, else the sun block of QUERY.json."),
         az_convention: str = typer.Option("compass", "--az-convention",
                                           help=az_convention_help("the AZ of --map-sun and --query-sun is")),
-        utc: Optional[str] = typer.Option(None, "--utc", help="With --relight: flight time, UTC ISO 8601 (e.g. "
-                                          "2031-05-10T12:00:00Z); Mars24 sun at the map's centre."),
-        date: Optional[str] = typer.Option(None, "--date", help="With --relight: flight's Earth date YYYY-MM-DD "
-                                           "(UTC); use with --lmst."),
-        lmst: Optional[str] = typer.Option(None, "--lmst", help="With --relight: flight's local mean solar time "
-                                           "HH:MM[:SS] (Mars hours) at the map's centre; use with --date."),
+        utc: Optional[str] = typer.Option(None, "--utc", help="With --relight (or such weights): flight "
+                                          "time, UTC ISO 8601 (e.g. 2031-05-10T12:00:00Z); Mars24 sun at the map's "
+                                          "centre."),
+        date: Optional[str] = typer.Option(None, "--date", help="With --relight (or such weights): "
+                                           "flight's Earth date YYYY-MM-DD (UTC); use with --lmst."),
+        lmst: Optional[str] = typer.Option(None, "--lmst", help="With --relight (or such weights): "
+                                           "flight's local mean solar time HH:MM[:SS] (Mars hours) at the map's "
+                                           "centre; use with --date."),
     ):
         """Localize a query image on a map: pose (centre, rotation, lat/lon) in the map's CRS, in JSON.
 

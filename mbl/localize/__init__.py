@@ -16,7 +16,8 @@ dict; failing to localize is a result (`status` "failed" with a `reason`), bad i
 With `relight=True` the search area (plus a margin) is first re-shaded from the elevation to the query's
 sun (martian_cli.relight, docs/relight.md) and the windows are cut from it, for any matcher: the map's
 sun from its metadata or `map_sun`, the query's from `query_sun` (angles, or a time through Mars24)
-or the query's own render JSON.
+or the query's own render JSON. Geo-LoFTR weights whose depth branch shades the DTM by the query's sun
+(`aliked-sunlit`) take the query's sun the same way, relit or not (`matcher_sun` in the result).
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ from ..matchers import Matcher, default_matcher, make_matcher
 from ..search import layout_windows, search_area, window_shape, windows_box
 from .config import CONFIGS, LocalizeConfig, load_config
 from .inputs import (
+    matcher_sun,
     read_inputs,
     relight_suns,
     resolve_map_sun,  # mbl.fly.flight imports it from here
@@ -71,7 +73,8 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
     loftr/geoloftr; cache: folder or FeatureCache for map-window features (and relit areas); out: write
     the result JSON; viz: write a picture of the inlier matches; relight: re-shade the search area to the
     query's sun first (`config.relight_config`); map_sun: (EL, AZ) degrees, default from the map's
-    metadata; query_sun: see `inputs.resolve_query_sun`; tilt_prior_deg: (pitch, roll) of the camera in
+    metadata; query_sun: see `inputs.resolve_query_sun` (the relight's, and the one Geo-LoFTR weights of
+    `aliked-sunlit` shade the DTM by, relit or not); tilt_prior_deg: (pitch, roll) of the camera in
     degrees as `martian_cli.frames.rotation_from_ypr` defines them, from the vehicle's IMU, good to
     `config.tilt_prior_sigma_deg`: PnP then knows the gravity direction (`mbl.gravity_pnp`).
     """
@@ -86,11 +89,14 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
     cam, grid = inputs.camera, inputs.grid
     area = search_area(grid, None if prior is None else prior[:2], cfg.search_size_m, prior_sigma)
     windows = layout_windows(grid, area, window_shape(cam.width, cam.height, cfg.window_px(grid.res)), cfg.window_overlap)
-    suns = relight_suns(relight, map_sun, query_sun, inputs, cfg.relight_config)
+    m = _matcher(matcher, weights, relight)
+    suns = relight_suns(relight, map_sun, query_sun, inputs, cfg.relight_config, m.needs_sun)
+    flight_sun = matcher_sun(m.needs_sun, suns, query_sun, inputs, m.weights)
+    if flight_sun is not None:  # a Geo-LoFTR that shades the DTM by the query's sun
+        m.set_query_sun(flight_sun[0])
     # a relit area reaches past the windows: cast shadows and the relight's filters come in from outside
     box = windows_box(grid, windows, 0 if suns is None else int(math.ceil(cfg.relight_margin_m / grid.res)))
     elevation = open_elevation(inputs.map_path, grid, box.grid(grid).bounds, dtm)
-    m = _matcher(matcher, weights, suns)
     cfg = cfg.for_matcher(m)
     wc = open_cache(cache, inputs.map_path, m, elevation, cfg, suns, box)
     times["load"] = time.perf_counter() - t_start
@@ -109,6 +115,8 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
         "crs": grid.crs.to_dict(),
         "search_area_px": area.to_list(),
         "relight": {"enabled": False} if suns is None else {"enabled": True, **suns.to_dict(), "area_px": box.to_list()},
+        "matcher_sun": None if flight_sun is None else {"elevation_deg": flight_sun[0][0],
+                                                        "azimuth_deg": flight_sun[0][1], **flight_sun[1]},
         "config": asdict(cfg),
     }
 
@@ -165,18 +173,13 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
     return _finish(record, times, t_start, out, reason, **pose, **fields)
 
 
-def _matcher(matcher: str | Matcher | None, weights, suns) -> Matcher:
+def _matcher(matcher: str | Matcher | None, weights, relight: bool) -> Matcher:
     if isinstance(matcher, Matcher):
         if weights is not None:
             raise UserError("pass weights when naming the matcher, not with a Matcher instance")
         m = matcher
     else:
-        m = make_matcher(matcher or default_matcher(), None if weights is None else str(weights), relit=suns is not None)
-    if m.needs_sun:  # a Geo-LoFTR that shades the DTM by the query's sun
-        if suns is None:
-            raise UserError(f"{m.weights}: these weights shade the DTM by the query's sun; add --relight (and "
-                            "--query-sun EL,AZ where the query's metadata has no sun)")
-        m.set_query_sun(suns.query_sun)
+        m = make_matcher(matcher or default_matcher(), None if weights is None else str(weights), relit=relight)
     if m.uses_depth and m.depth_input != "product":
         raise UserError(f"{m.weights}: trained with the true surface as its depth (train --depth-input "
                         f"{m.depth_input}, an oracle experiment); a flight has only the DTM: score it with "

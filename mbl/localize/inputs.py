@@ -127,17 +127,33 @@ class RelightSuns:
                 "query_sun": {"elevation_deg": self.query_sun[0], "azimuth_deg": self.query_sun[1], **self.query_from}}
 
 
-def relight_suns(relight: bool, map_sun, query_sun, inputs: Inputs, rcfg: RelightConfig) -> RelightSuns | None:
+def relight_suns(relight: bool, map_sun, query_sun, inputs: Inputs, rcfg: RelightConfig,
+                 matcher_takes_sun: bool = False) -> RelightSuns | None:
     """Both suns when relighting with `rcfg` (None otherwise); a sun given without relight is refused, not
-    ignored."""
+    ignored, unless it is the query's and the matcher takes it (`matcher_sun`)."""
     if not relight:
-        if map_sun is not None or query_sun is not None:
-            raise UserError("a map or query sun is only used to relight the map: add --relight (relight=True)")
+        if map_sun is not None:
+            raise UserError("a map sun is only used to relight the map: add --relight (relight=True)")
+        if query_sun is not None and not matcher_takes_sun:
+            raise UserError("a query sun is only used to relight the map (add --relight, relight=True) or by "
+                            "Geo-LoFTR weights that shade the DTM by it")
         return None
     rcfg.validate()
     msun, msun_from = resolve_map_sun(inputs.map_path, map_sun)
     qsun, qsun_from = resolve_query_sun(query_sun, inputs.query_path, inputs.grid)
     return RelightSuns(msun, msun_from, qsun, qsun_from)
+
+
+def matcher_sun(needs_sun: bool, suns: RelightSuns | None, query_sun, inputs: Inputs, weights: str | None
+                ) -> tuple[tuple[float, float], dict] | None:
+    """The flight's sun for a matcher that shades the DTM by it (the relight's, else found as
+    `resolve_query_sun` finds it); None for any other matcher."""
+    if not needs_sun:
+        return None
+    if suns is not None:
+        return suns.query_sun, suns.query_from
+    return resolve_query_sun(query_sun, inputs.query_path, inputs.grid,
+                             needed_by=f"{weights}: these weights shade the DTM by the flight's sun, so they need it")
 
 
 def resolve_map_sun(map_path: str | os.PathLike, map_sun=None) -> tuple[tuple[float, float], str]:
@@ -147,11 +163,13 @@ def resolve_map_sun(map_path: str | os.PathLike, map_sun=None) -> tuple[tuple[fl
     return required_map_sun(map_path), f"metadata of {map_path}"
 
 
-def resolve_query_sun(query_sun, query_path: str | os.PathLike | None, grid: Grid) -> tuple[tuple[float, float], dict]:
+def resolve_query_sun(query_sun, query_path: str | os.PathLike | None, grid: Grid,
+                      needed_by: str = "relighting needs the flight's sun") -> tuple[tuple[float, float], dict]:
     """The flight's sun (elevation, compass azimuth; degrees) and where it came from.
 
     query_sun: (EL, AZ); or a time, {"utc": ISO 8601} or {"date": YYYY-MM-DD, "lmst": HH:MM[:SS]}, through
     Mars24 at the map's centre; or None: the "sun" block of the query's render JSON (QUERY.json).
+    needed_by: what the refusal says needs it, when there is none.
     """
     if isinstance(query_sun, dict):
         return _sun_from_time(query_sun, grid)
@@ -168,7 +186,7 @@ def resolve_query_sun(query_sun, query_path: str | os.PathLike | None, grid: Gri
             return (check_sun((sun["elevation_deg"], sun["azimuth_deg"]), f"{side} sun"),
                     {"source": f"query render json {side}"})
     where = "" if side is None else f" ({side.name} has no sun block)" if side.is_file() else f" (there is no {side.name})"
-    raise UserError(f"relighting needs the flight's sun: give --query-sun EL,AZ, --utc, or --date with --lmst{where}")
+    raise UserError(f"{needed_by}: give --query-sun EL,AZ, --utc, or --date with --lmst{where}")
 
 
 def sun_change(map_path: str | os.PathLike, query_path: str | os.PathLike
