@@ -256,9 +256,12 @@ def solar_irradiance_w_m2(utc: dt.datetime | None = None) -> float:
 def parse_utc(text: str) -> dt.datetime:
     """ISO 8601 UTC ('2031-05-10T12:00:00Z', an offset, or naive = UTC) -> aware UTC datetime."""
     try:
-        return _as_utc(dt.datetime.fromisoformat(text.strip()))
+        when = dt.datetime.fromisoformat(text.strip())
     except ValueError:
         raise UserError(f"UTC {text!r}: expected ISO 8601 like 2031-05-10T12:00:00Z") from None
+    if len(text.strip()) <= len("2031-05-10"):  # a bare date would silently mean midnight
+        raise UserError(f"UTC {text!r}: give the time of day too, e.g. {text.strip()}T12:00:00Z")
+    return _as_utc(when)
 
 
 def parse_date(text: str) -> dt.date:
@@ -309,5 +312,5 @@ def daytime_sun(site_lat: float, site_lon: float, utc: dt.datetime | str | None 
     pos = sun_for(site_lat, site_lon, utc=utc, date=date, lmst=lmst)
     if pos.elevation_deg <= 0.0:
         raise UserError(f"the sun is below the horizon then (elevation {pos.elevation_deg:.1f} deg at LMST "
-                        f"{format_hms(pos.lmst_hours)}{where}); pick a daytime LMST")
+                        f"{format_hms(pos.lmst_hours)}{where}); pick a {'UTC' if lmst is None else 'LMST'} in the martian day")
     return pos.to_sun()

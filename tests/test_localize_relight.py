@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from types import SimpleNamespace
 
 import cv2
@@ -190,7 +191,12 @@ def _bad(lit, tiny_site, tmp):
     """name -> (CLI arguments after `localize`, text the one-line error must contain)."""
     q, m, d = str(lit.query), str(lit.map), str(lit.dtm)
     rl = ["--matcher", "sift", "--relight"]
+    noaz = tmp / "q_noaz.png"  # a query whose render JSON has a sun block without its azimuth
+    shutil.copy(lit.query, noaz)
+    write_json(tmp / "q_noaz.json", {**read_json(lit.query_with_sun.with_suffix(".json")), "sun": {"elevation_deg": 20.0}})
     return {
+        "sun block without azimuth": ([str(noaz), "--map", m, "--dtm", d, *rl], "sun block lacks azimuth_deg"),
+        "utc without a time": ([q, "--map", m, "--dtm", d, *rl, "--utc", "2031-05-10"], "give the time of day too"),
         # the shared tiny site's ortho is unshaded: nothing records a sun for it
         "no map sun": ([q, "--map", str(tiny_site.path("ortho")), "--dtm", str(tiny_site.path("dtm")), *rl,
                         "--query-sun", "40,200"], "give --map-sun EL,AZ"),
@@ -209,7 +215,7 @@ def _bad(lit, tiny_site, tmp):
     }
 
 
-@pytest.mark.parametrize("case", ["no map sun", "map sun elevation", "query sun elevation", "no query sun",
+@pytest.mark.parametrize("case", ["sun block without azimuth", "utc without a time", "no map sun", "map sun elevation", "query sun elevation", "no query sun",
                                   "sun and time", "sun at night", "sun without relight",
                                   "unknown azimuth convention"])
 def test_bad_relight_input_is_one_line_and_exit_2(lit, tiny_site, tmp_path, case):

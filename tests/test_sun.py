@@ -164,6 +164,8 @@ def test_parsers_accept():
     assert sun.parse_utc("2031-05-10 14:00+02:00") == dt.datetime(2031, 5, 10, 12, tzinfo=dt.timezone.utc)
     with pytest.raises(UserError, match="ISO 8601"):
         sun.parse_utc("May 10")
+    with pytest.raises(UserError, match="give the time of day too"):  # not silently midnight
+        sun.parse_utc("2031-05-10")
 
 
 @pytest.mark.parametrize("kwargs", [{}, {"utc": "2031-05-10T12:00:00Z", "date": "2031-05-10", "lmst": "15:00"},

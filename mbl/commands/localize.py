@@ -171,16 +171,19 @@ MOVED_SUN_DEG = 15.0  # a sun this far from the map's changes the shadows enough
 
 
 def moved_sun_hint(query: Path, map_path: Path, result: dict) -> str | None:
-    """For a pose that failed without --relight while the flight's sun is far from the map's (both known
-    from their metadata: without --relight no sun may be given): what the suns were and what to try."""
+    """For a pose that failed without --relight while the flight's sun is far from the map's (the map's
+    from its metadata, the flight's as the run had it, else from the query's): what the suns were and
+    what to try."""
     from mbl.localize.inputs import sun_change
-    from mbl.matchers import MOVED_SUN_MATCHER
+    from mbl.matchers import MOVED_SUN_MATCHER, RELIT_TRAINED
 
-    change = sun_change(map_path, query)
+    used = result.get("matcher_sun")
+    change = sun_change(map_path, query, None if used is None else (used["elevation_deg"], used["azimuth_deg"]))
     if change is None or change[2] < MOVED_SUN_DEG:
         return None
     (me, ma), (qe, qa), angle = change
-    matcher = "" if result["matcher"] == MOVED_SUN_MATCHER else f" --matcher {MOVED_SUN_MATCHER}"
+    # the learned matchers ship weights trained on relit windows: --relight is the change for them
+    matcher = "" if result["matcher"] in RELIT_TRAINED else f" --matcher {MOVED_SUN_MATCHER}"
     tilt = "" if result.get("tilt_prior_deg") is not None else "; with the vehicle's attitude, add --tilt-prior PITCH,ROLL"
     return (f"hint: the map's sun (EL {me:.0f}, AZ {ma:.0f}) and the flight's (EL {qe:.0f}, AZ {qa:.0f}) are {angle:.0f} "
             f"deg apart: try --relight{matcher}{tilt} (docs/relight.md)")

@@ -133,10 +133,10 @@ def relight_suns(relight: bool, map_sun, query_sun, inputs: Inputs, rcfg: Religh
     ignored, unless it is the query's and the matcher takes it (`matcher_sun`)."""
     if not relight:
         if map_sun is not None:
-            raise UserError("a map sun is only used to relight the map: add --relight (relight=True)")
+            raise UserError("a map sun is only used to relight the map: add --relight")
         if query_sun is not None and not matcher_takes_sun:
-            raise UserError("a query sun is only used to relight the map (add --relight, relight=True) or by "
-                            "Geo-LoFTR weights that shade the DTM by it")
+            raise UserError("a query sun is only used to relight the map (add --relight) or by Geo-LoFTR "
+                            "weights that shade the DTM by it")
         return None
     rcfg.validate()
     msun, msun_from = resolve_map_sun(inputs.map_path, map_sun)
@@ -185,17 +185,22 @@ def resolve_query_sun(query_sun, query_path: str | os.PathLike | None, grid: Gri
         if isinstance(sun, dict) and "elevation_deg" in sun and "azimuth_deg" in sun:
             return (check_sun((sun["elevation_deg"], sun["azimuth_deg"]), f"{side} sun"),
                     {"source": f"query render json {side}"})
+        if isinstance(sun, dict):
+            lacks = " and ".join(k for k in ("elevation_deg", "azimuth_deg") if k not in sun)
+            raise UserError(f"{needed_by}: {side}'s sun block lacks {lacks}; complete it or give --query-sun EL,AZ, "
+                            "--utc, or --date with --lmst")
     where = "" if side is None else f" ({side.name} has no sun block)" if side.is_file() else f" (there is no {side.name})"
     raise UserError(f"{needed_by}: give --query-sun EL,AZ, --utc, or --date with --lmst{where}")
 
 
-def sun_change(map_path: str | os.PathLike, query_path: str | os.PathLike
+def sun_change(map_path: str | os.PathLike, query_path: str | os.PathLike, query_sun=None
                ) -> tuple[tuple[float, float], tuple[float, float], float] | None:
-    """The map's sun, the flight's sun and the angle between their directions (degrees), where both
-    files' metadata record one (as `relight_suns` would find them); None where either does not."""
+    """The map's sun, the flight's sun (`query_sun` (EL, AZ) where a run used one, else the query's
+    metadata) and the angle between their directions (degrees), as `relight_suns` would find them;
+    None where either is unknown."""
     try:
         msun, _ = resolve_map_sun(map_path)
-        qsun, _ = resolve_query_sun(None, query_path, None)
+        qsun = tuple(query_sun) if query_sun is not None else resolve_query_sun(None, query_path, None)[0]
     except UserError:
         return None
     return msun, qsun, sun_angle_deg(msun, qsun)
