@@ -20,7 +20,7 @@ from .frames import MARTIAN_CAMERA, AzConvention, PinholeCamera, camera_from_dic
 from .layout import map_item, query_item
 from .progress import progress_bar
 from .realism import Realism, realism_from_dict
-from .render import Pose, SiteRenderer, check_elevation
+from .render import Pose, SiteRenderer, check_azimuth, check_elevation
 from .render_files import write_map, write_observation
 from .site import load_site
 from .sun import Sun
@@ -52,29 +52,46 @@ class DatasetConfig:
     render: RenderSettings = RenderSettings()
     realism: Realism = Realism()
 
-    def check(self) -> None:
+    def check(self, names: dict[str, str] | None = None) -> None:
+        """Refuse a config that cannot be rendered. `names`: what the user called a field (a flag such as
+        --alt, or a TOML key), for the messages; a field not in it is named as itself."""
+        def name(field: str) -> str:
+            return (names or {}).get(field, field)
+
+        def value(field: str) -> str:
+            return ",".join(f"{v:g}" for v in getattr(self, field))
+
         self.render.check()
         self.realism.check()
         if not (0.1 <= self.obs_sun_el_power <= 10.0):
-            raise UserError(f"observations sun_el_power {self.obs_sun_el_power}: need 0.1-10 (1 = uniform)")
+            raise UserError(f"{name('obs_sun_el_power')} {self.obs_sun_el_power}: need 0.1-10 (1 = uniform)")
         if self.observations < 0:
-            raise UserError(f"observations {self.observations}: need 0 or more")
+            raise UserError(f"{name('observations')} {self.observations}: need 0 or more")
         AzConvention.parse(self.az_convention)
-        for name in ("altitude_m", "yaw_deg", "pitch_deg", "roll_deg", "obs_sun_el_deg", "obs_sun_az_deg"):
-            lo, hi = getattr(self, name)
+        for field in (*_RANGES, *_LISTS):
+            if not all(np.isfinite(getattr(self, field))):
+                raise UserError(f"{name(field)} {value(field)}: must be finite numbers")
+        for field in _RANGES:
+            lo, hi = getattr(self, field)
             if lo > hi:
-                raise UserError(f"{name} [{lo}, {hi}]: need lo <= hi")
+                raise UserError(f"{name(field)} {value(field)}: need lo <= hi")
         if self.altitude_m[0] <= 0:
-            raise UserError(f"altitude_m {list(self.altitude_m)}: altitudes above ground must be positive")
+            raise UserError(f"{name('altitude_m')} {value('altitude_m')}: altitudes above ground must be positive")
         for el in (*self.obs_sun_el_deg, *self.map_sun_el_deg):
             check_elevation(el)
-        lo = 0.0 if self.az_convention == "compass" else -360.0  # the paper's azimuths may be negative
         for az in (*self.obs_sun_az_deg, *self.map_sun_az_deg):
-            if not lo <= az <= 360.0:
-                raise UserError(f"sun azimuth {az} deg is outside {lo:g}..360 deg ({self.az_convention}); "
-                                "give azimuths in degrees within one turn")
+            check_azimuth(az)
+        # azimuths are taken modulo 360 as `render --az` takes them, so 0 and 360 are one sun, whose map
+        # would be rendered twice under one name
+        compass = [AzConvention(self.az_convention).to_compass(az) for az in self.map_sun_az_deg]
+        if len(set(compass)) < len(compass):
+            raise UserError(f"{name('map_sun_az_deg')} {value('map_sun_az_deg')}: an azimuth is given twice (they are "
+                            "taken modulo 360 deg, so 0 and 360 are one); give each once")
+        if len(set(self.map_sun_el_deg)) < len(self.map_sun_el_deg):
+            raise UserError(f"{name('map_sun_el_deg')} {value('map_sun_el_deg')}: an elevation is given twice; "
+                            "give each once")
         if self.bits not in (8, 16):
-            raise UserError(f"bits {self.bits}: images are 8 or 16 bits")
+            raise UserError(f"{name('bits')} {self.bits}: images are 8 or 16 bits")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -98,10 +115,13 @@ _RANGES = ("altitude_m", "yaw_deg", "pitch_deg", "roll_deg", "obs_sun_el_deg", "
 _LISTS = ("map_sun_el_deg", "map_sun_az_deg")
 
 
-def dataset_config(path: str | os.PathLike | None = None, **overrides) -> DatasetConfig:
+def dataset_config(path: str | os.PathLike | None = None, flags: dict[str, str] | None = None,
+                   **overrides) -> DatasetConfig:
     """A TOML config (sections: top level, [observations], [maps], [render]) with keyword overrides
-    (DatasetConfig field names, RenderSettings fields engine/device/samples/denoise/sky_fraction)."""
+    (DatasetConfig field names, RenderSettings fields engine/device/samples/denoise/sky_fraction).
+    `flags`: the command-line flag of each override field, which the messages name."""
     values: dict = {}
+    names: dict[str, str] = {}  # field -> what the user called it (a TOML key or a flag)
     if path is not None:
         p = Path(path)
         if not p.is_file():
@@ -122,7 +142,10 @@ def dataset_config(path: str | os.PathLike | None = None, **overrides) -> Datase
                     raise UserError(f"{p}: unknown key {key!r} in [{section or 'top level'}]; "
                                     f"known: {', '.join(_TOML_KEYS[section])}")
                 values[_TOML_KEYS[section][key]] = value
-    values.update({k: v for k, v in overrides.items() if v is not None})
+                names[_TOML_KEYS[section][key]] = f"[{section}] {key}" if section else key
+    given = {k: v for k, v in overrides.items() if v is not None}
+    values.update(given)
+    names.update({k: (flags or {}).get(k, k) for k in given})
     render_keys = {"engine", "device", "samples", "denoise", "sky_fraction"}
     settings = RenderSettings(**{k: values.pop(k) for k in list(values) if k in render_keys})
     try:
@@ -145,7 +168,7 @@ def dataset_config(path: str | os.PathLike | None = None, **overrides) -> Datase
         cfg = DatasetConfig(**values, render=settings)
     except (TypeError, ValueError) as exc:
         raise UserError(f"dataset config: {exc}") from None
-    cfg.check()
+    cfg.check(names)
     return cfg
 
 

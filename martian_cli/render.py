@@ -51,6 +51,15 @@ def check_elevation(el: float) -> None:
                         "the horizon cannot light a map) and at most 90")
 
 
+def check_azimuth(az: float) -> None:
+    """One rule for every sun azimuth a user gives (render, dataset), in either convention: finite and within
+    one turn either way, then taken modulo 360 (-90 is 270, 360 is 0); beyond a turn is likely a typo."""
+    if not math.isfinite(az):
+        raise UserError(f"sun azimuth {az} deg: must be a finite number of degrees")
+    if not -360.0 <= az <= 360.0:
+        raise UserError(f"sun azimuth {az} deg is outside -360..360 deg: give an azimuth within one turn")
+
+
 TILE_PX_RANGE = (64, 8192)
 
 
@@ -89,8 +98,7 @@ def make_sun(site: Site | None = None, el: float | None = None, az: float | None
     if el is None or az is None:
         raise UserError("give the sun as --el and --az (degrees), or as --utc, or as --date with --lmst")
     check_elevation(el)
-    if not math.isfinite(az):
-        raise UserError(f"sun azimuth {az} deg: must be a finite number of degrees")
+    check_azimuth(az)
     return Sun(float(el), float(convention.to_compass(az)))
 
 
@@ -184,7 +192,7 @@ class SiteRenderer:
         sb = self.bounds
         region = region or sb
         xmin, ymin, xmax, ymax = region
-        if xmin >= xmax or ymin >= ymax:
+        if not (xmin < xmax and ymin < ymax):  # so written, NaN bounds are refused too
             raise UserError(f"--region {region}: need xmin < xmax and ymin < ymax (world metres)")
         if xmin < sb[0] - 1e-6 or ymin < sb[1] - 1e-6 or xmax > sb[2] + 1e-6 or ymax > sb[3] + 1e-6:
             raise UserError(f"--region {_fmt_bounds(region)} leaves the site {_fmt_bounds(sb)} (world metres)")
@@ -226,6 +234,11 @@ class SiteRenderer:
     def pose(self, x: float | None = None, y: float | None = None, altitude_agl: float = 100.0,
              yaw: float = 0.0, pitch: float = 0.0, roll: float = 0.0) -> Pose:
         """Camera at (x, y) world metres (default the site centre), `altitude_agl` above the surface."""
+        for option, v in (("--alt", altitude_agl), ("--yaw", yaw), ("--pitch", pitch), ("--roll", roll)):
+            if not math.isfinite(v):
+                raise UserError(f"{option} {v}: must be a finite number")
+        if not all(math.isfinite(v) for v in (x, y) if v is not None):  # before numpy warns on sampling
+            raise UserError(f"--xy {x},{y}: the camera position must be finite world metres")
         if altitude_agl <= 0:
             raise UserError(f"altitude {altitude_agl} m above ground puts the camera at or below the terrain; "
                             "give a positive --alt")
@@ -237,8 +250,9 @@ class SiteRenderer:
             raise UserError(f"no terrain under the camera at ({x:.2f}, {y:.2f}); the site covers "
                             f"{_fmt_bounds(self.bounds)} (world metres)")
         R = rotation_from_ypr(yaw, pitch, roll)
+        # the heading is recorded in [0, 360) as sun azimuths are (--yaw 720 is north)
         return Pose(R, np.array([x, y, ground + altitude_agl]), float(altitude_agl), ground,
-                    {"yaw_deg": yaw, "pitch_deg": pitch, "roll_deg": roll})
+                    {"yaw_deg": float(yaw) % 360.0, "pitch_deg": pitch, "roll_deg": roll})
 
     def footprint(self, cam: PinholeCamera, pose: Pose) -> tuple[np.ndarray, np.ndarray] | None:
         """Image corners on the ground, conservative: where each corner ray is first under the lowest

@@ -16,6 +16,7 @@ import json
 import math
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -34,7 +35,7 @@ from .fileio import (
 from .geotiff import covering_window, read_dtm_cover, read_geotiff, read_grid, write_geotiff
 from .layout import sidecar_of
 from .map_sun import map_site, required_map_sun
-from .sfs import SfsConfig, TileResult, solve_tile
+from .sfs import SfsConfig, TileResult, as_brightness, solve_tile
 from .site import resample_to
 from .sun import check_sun
 
@@ -119,8 +120,28 @@ def output_paths(out_path: Path) -> dict[str, Path]:
             "albedo": out_path.with_name(out_path.stem + "_albedo.tif"), "record": sidecar_of(out_path)}
 
 
+SCAN_PX = 1 << 22  # map pixels read at a time by `_brightness_span`: bounded memory on a map of any size
+
+
+def _brightness_span(path: Path, grid) -> tuple[float, float] | None:
+    """The least and greatest brightness of the map's pixels with signal (`as_brightness`), None if it has
+    none. Read in strips and stopped once two differ: an ordinary map needs its first strip only."""
+    rows = max(1, SCAN_PX // grid.width)
+    span = None
+    for r0 in range(0, grid.height, rows):
+        b = as_brightness(read_geotiff(path, (0, r0, grid.width, min(rows, grid.height - r0))).data)
+        b = b[np.isfinite(b)]
+        if b.size:
+            lo, hi = float(b.min()), float(b.max())
+            span = (lo, hi) if span is None else (min(span[0], lo), max(span[1], hi))
+            if span[0] < span[1]:
+                break
+    return span
+
+
 def _check_inputs(map_paths: list[Path], dtm_path: Path, map_suns):
-    """Every check before any work: the maps' grids and sites, their suns, the DTM's CRS and cover."""
+    """Every check before any work: the maps' grids and sites, their suns, the DTM's CRS and cover, the
+    maps' pixels. Returns the grids, the suns and the maps without contrast (path, their one brightness)."""
     grid = read_grid(map_paths[0])
     for p in map_paths[1:]:
         g = read_grid(p)
@@ -149,7 +170,15 @@ def _check_inputs(map_paths: list[Path], dtm_path: Path, map_suns):
     if not np.isfinite(read_geotiff(dtm_path, window, elevation=True).data).any():
         raise UserError(f"--dtm {dtm_path}: no valid elevation over the map (all no-data); give a DTM with "
                         "heights there")
-    return grid, dtm_grid, suns
+    flat = []
+    for p in map_paths:
+        span = _brightness_span(p, grid)
+        if span is None:  # the solver would hand back the DTM and call it supported
+            raise UserError(f"{p}: the map has no valid pixels (all no-data, saturated or not positive); give a "
+                            "map with image data")
+        if span[0] == span[1]:
+            flat.append((p, span[0]))
+    return grid, dtm_grid, suns, flat
 
 
 def _run_key(map_paths, dtm_path, suns, config) -> str:
@@ -163,12 +192,14 @@ def _run_key(map_paths, dtm_path, suns, config) -> str:
 
 
 def sfs_geotiff(map_path, dtm_path, out_path, *, maps=(), map_suns=None, config: SfsConfig = SfsConfig(),
-                shard: str | None = None, show_progress: bool = False) -> dict:
+                shard: str | None = None, show_progress: bool = False,
+                warn: Callable[[str], None] | None = None) -> dict:
     """Refine the DTM GeoTIFF from the map GeoTIFF(s) and write the refined elevation, its confidence and
     albedo rasters (martian_cli.sfs_files.output_paths) on the map's grid; returns a summary.
 
     map_suns: one (EL, AZ) per map (map_path first, then `maps`), or None to read each map's metadata.
     shard: "K/N" solves the K-th share of the tiles; the outputs are written once every tile is saved.
+    warn: called with a one-line warning about the inputs (a map without contrast) once they are checked.
     """
     t0 = time.perf_counter()
     config.validate()
@@ -179,12 +210,16 @@ def sfs_geotiff(map_path, dtm_path, out_path, *, maps=(), map_suns=None, config:
     if len({p.resolve() for p in map_paths}) != len(map_paths):
         raise UserError("a map is given twice; give each map once")
     k, n = parse_shard(shard)
-    grid, dtm_grid, suns = _check_inputs(map_paths, dtm_path, map_suns)
+    grid, dtm_grid, suns, flat = _check_inputs(map_paths, dtm_path, map_suns)
     outs = output_paths(out_path)
     check_outputs({"--out": outs["elevation"], "the confidence raster": outs["confidence"],
                    "the albedo raster": outs["albedo"], "the record": outs["record"]}, [*map_paths, dtm_path])
     for label, p in outs.items():
         check_writable(p, f"the {label} output")
+    for p, value in flat:
+        if warn is not None:
+            warn(f"{p}: every valid pixel of the map is {value:g}, so it carries no shading; the refined elevation "
+                 "will stay the DTM's")
 
     key = _run_key(map_paths, dtm_path, suns, config)
     done = _finished(outs, key)
@@ -246,7 +281,8 @@ def sfs_geotiff(map_path, dtm_path, out_path, *, maps=(), map_suns=None, config:
     write_geotiff(outs["confidence"], result.confidence, grid)
     write_geotiff(outs["elevation"], result.elevation, grid)
     summary.update(done=True, outputs={k: str(v) for k, v in outs.items()},
-                   supported_fraction=float(np.isfinite(result.elevation).mean()),
+                   # supported: refined from a map's pixels; a pixel no map shows only keeps the DTM's height
+                   supported_fraction=float((np.isfinite(result.elevation) & np.isfinite(result.albedo)).mean()),
                    confident_fraction=float((result.confidence > 0.5).mean()), seconds=time.perf_counter() - t0)
     write_json(outs["record"], {"kind": "sfs", "key": key, "config": asdict(config), **summary})
     _remove_tiles(tiles_dir)

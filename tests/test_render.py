@@ -336,6 +336,15 @@ def test_default_site_pose_is_nadir_at_100m_over_the_centre(tiny_site):
     assert np.allclose(p.R_world_from_cam, np.diag([1.0, -1.0, -1.0]))
 
 
+def test_the_recorded_yaw_is_normalised_like_sun_azimuths(tiny_site):
+    """Found by probing (issue 15): --yaw 720 was recorded as 720; --az 360 is recorded as 0."""
+    r = SiteRenderer(tiny_site)
+    for yaw, recorded in ((720.0, 0.0), (-90.0, 270.0), (405.0, 45.0)):
+        pose = r.pose(yaw=yaw)
+        assert pose.attitude["yaw_deg"] == pytest.approx(recorded)
+        assert np.allclose(pose.R_world_from_cam, r.pose(yaw=recorded).R_world_from_cam)
+
+
 def test_vertex_budget_coarsens_the_mesh(tiny_site):
     cam = PinholeCamera.from_lens(64, 48, 32.0, 80.0)
     pose = SiteRenderer(tiny_site, FAST).pose(altitude_agl=20.0)
@@ -358,6 +367,15 @@ def test_vertex_budget_coarsens_the_mesh(tiny_site):
     (["--az", "inf"], "finite"),
     (["--res", 0], "--res 0.0: map resolution must be positive"),
     (["--res", "nan"], "map resolution must be positive"),
+    # NaN and inf angles and altitude, found by probing (issue 8): each one a traceback
+    (["--alt", "nan"], "--alt nan: must be a finite number"),
+    (["--alt", "inf"], "--alt inf: must be a finite number"),
+    (["--yaw", "inf"], "--yaw inf: must be a finite number"),
+    (["--yaw", "nan"], "--yaw nan: must be a finite number"),
+    (["--pitch", "nan"], "--pitch nan: must be a finite number"),
+    (["--roll", "-inf"], "--roll -inf: must be a finite number"),
+    (["--xy", "nan,0"], "--xy nan,0.0: the camera position must be finite"),  # no numpy warning line first
+    (["--region", "nan,0,10,10"], "need xmin < xmax"),
 ])
 def test_tile_and_sun_are_range_checked(render_cli, tiny_site, tmp_path, no_blender, args, message):
     base = {"--el": 10, "--az": 0}

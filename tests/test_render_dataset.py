@@ -11,6 +11,7 @@ import pytest
 from martian_cli.dataset import dataset_config, map_suns
 from martian_cli.errors import UserError
 from martian_cli.frames import Grid, MarsCRS
+from martian_cli.render import make_sun
 
 DATASET_TOML = """
 seed = 3
@@ -174,3 +175,60 @@ def test_dataset_resume_redoes_a_truncated_png_and_a_deleted_depth(render_cli, d
     res = render_cli(*args)
     assert "rendered 1," in res.output and (out / "queries" / "obs_000000_depth.npz").is_file(), res.output
     assert "rendered 0," in render_cli(*args).output
+
+
+# ------------------------------------------------------------------- bad input found by probing (issue 14)
+
+@pytest.mark.parametrize("args, message", [
+    (["--alt", "nan,100"], "--alt nan,100: must be finite numbers"),  # tracebacks (issue 8)
+    (["--yaw", "0,inf"], "--yaw 0,inf: must be finite numbers"),
+    (["--pitch", "0,nan"], "--pitch 0,nan: must be finite numbers"),
+    (["--roll", "0,inf"], "--roll 0,inf: must be finite numbers"),
+    (["--map-az", "nan"], "--map-az nan: must be finite numbers"),
+    (["--map-az", "0:inf:10"], "need finite START < STOP"),
+    (["--alt", "100,60"], "--alt 100,60: need lo <= hi"),  # named the field altitude_m (issue 17)
+    (["--map-az", "0,360"], "--map-az 0,360: an azimuth is given twice"),  # two names of one sun (issue 15)
+    (["--map-az", "90", "--map-el", "30,30"], "--map-el 30,30: an elevation is given twice"),
+])
+def test_dataset_flags_are_checked_by_their_names(render_cli, tiny_site, tmp_path, no_blender, args, message):
+    res = render_cli("dataset", "--site", tiny_site.folder, "--n-obs", 1, "--map-el", "30", *args,
+                     "--out", tmp_path / "ds")
+    assert res.exit_code == 2, res.output
+    assert message in res.output and len(res.output.strip().splitlines()) == 1, res.output
+    assert not (tmp_path / "ds").exists()
+
+
+def test_dataset_azimuths_are_taken_modulo_360_as_render_takes_them():
+    """Found by probing (issue 15): --map-az -90 and --obs-az -90 were refused, which `render --az` takes."""
+    cfg = dataset_config(map_sun_el_deg=(30.0,), map_sun_az_deg=(-90.0, 360.0), obs_sun_az_deg=(-90.0, -90.0))
+    assert [n for n, _ in map_suns(cfg)] == ["map_el30_az270", "map_el30_az0"]
+    with pytest.raises(UserError, match="map_sun_az_deg 0,360: an azimuth is given twice"):
+        dataset_config(map_sun_az_deg=(0.0, 360.0))
+    for az in (400.0, -400.0):  # beyond a turn either way: refused by both commands alike
+        with pytest.raises(UserError, match="outside -360..360"):
+            dataset_config(obs_sun_az_deg=(0.0, az) if az > 0 else (az, 0.0))
+        with pytest.raises(UserError, match="outside -360..360"):
+            make_sun(None, 30.0, az)
+    assert make_sun(None, 30.0, -90.0).azimuth_deg == 270.0 and make_sun(None, 30.0, 360.0).azimuth_deg == 0.0
+
+
+def test_dataset_refuses_an_out_that_another_command_made(render_cli, tiny_site, tmp_path, no_blender):
+    """Found by probing (issue 1): render dataset replaced a triplets folder's manifest.json (orphaning its
+    parts) and rendered into a flight folder."""
+    from geoloftr.triplets import FORMAT
+
+    triplets, flight, interrupted = tmp_path / "tp", tmp_path / "fl", tmp_path / "tp_first"
+    triplets.mkdir()
+    (triplets / "manifest.json").write_text(json.dumps({"meta": {"format": FORMAT}, "count": 0, "items": {}}))
+    flight.mkdir()
+    (flight / "flight.json").write_text("{}")
+    (interrupted / "parts").mkdir(parents=True)  # a first make-triplets run stopped before its manifest
+    cases = {triplets: "is a triplets folder (make-triplets)", flight: "is a flight folder (mars-mbl fly)",
+             interrupted: "is a triplets folder"}
+    before = {p: sorted(p.rglob("*")) for p in cases}
+    for folder, message in cases.items():
+        res = render_cli("dataset", "--site", tiny_site.folder, "--n-obs", 1, "--map-el", "90", "--out", folder)
+        assert res.exit_code == 2, res.output
+        assert f"--out {folder} {message}" in res.output and len(res.output.strip().splitlines()) == 1, res.output
+        assert sorted(folder.rglob("*")) == before[folder]
+    assert json.loads((triplets / "manifest.json").read_text())["meta"] == {"format": FORMAT}

@@ -271,6 +271,31 @@ def test_bad_input_is_one_line_exit_2_nothing_written(site, tmp_path):
     assert f"from ({grid.x0 + 4.0:.3f}" in _bad(tmp_path, m, "--dtm", dtm, "--map", shifted)  # the grids' origins
     assert "once per map" in _bad(tmp_path, m, "--dtm", dtm, "--map", write_map(tmp_path, "m2", img, grid, (30.0, 0.0)),
                                   "--map-sun", "30,270")
+    # maps without a pixel of signal, found by probing: exit 0, the DTM back and "supported on 99%"
+    nodata = write_map(tmp_path, "nodata", np.zeros_like(img), grid, (30.0, 270.0))  # integer maps: 0 is no data
+    assert f"{nodata}: the map has no valid pixels" in _bad(tmp_path, nodata, "--dtm", dtm)
+    nan = write_map(tmp_path, "nan", np.full(img.shape, np.nan, np.float32), grid, (30.0, 0.0))
+    assert f"{nan}: the map has no valid pixels" in _bad(tmp_path, m, "--dtm", dtm, "--map", nan)
+
+
+def test_a_map_without_contrast_is_warned_of_and_support_needs_an_image(site, tmp_path):
+    """Found by probing: a constant map was solved without a word, and pixels no map shows counted as
+    supported (a map all no-data was "supported on 99%")."""
+    grid, dtm, sun = site["grid"], site["folder"] / "dtm.tif", (30.0, 270.0)
+    fast = ["--iterations", "2", "--tile-px", "128"]
+    flat = write_map(tmp_path, "flat", np.full(grid.shape, 128, np.uint8), grid, sun)
+    res = invoke(flat, "--dtm", dtm, "--out", tmp_path / "flat_z.tif", *fast)
+    assert res.exit_code == 0, res.output
+    warning = [line for line in res.output.splitlines() if line.startswith("warning:")]
+    assert len(warning) == 1 and f"{flat}: every valid pixel of the map is 128" in warning[0], res.output
+    half = render(site["truth"], site["albedo"], sun)
+    half[:, : grid.width // 2] = 0  # the western half without data
+    m = write_map(tmp_path, "half", half, grid, sun)
+    res = invoke(m, "--dtm", dtm, "--out", tmp_path / "half_z.tif", *fast)
+    assert res.exit_code == 0 and "warning" not in res.output, res.output
+    record = json.loads((tmp_path / "half_z.json").read_text())
+    assert 0.4 < record["supported_fraction"] <= 0.5
+    assert np.isfinite(read_geotiff(tmp_path / "half_z.tif").data).mean() > 0.9  # the DTM's heights stay there
 
 
 def test_bench_names_the_sfs_variant():

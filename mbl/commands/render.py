@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import typer
@@ -10,7 +11,7 @@ import typer
 from martian_cli.blender import RenderSettings
 from martian_cli.dataset import dataset_config, render_dataset
 from martian_cli.errors import UserError
-from martian_cli.fileio import check_writable
+from martian_cli.fileio import check_writable, read_json
 from martian_cli.frames import PinholeCamera, camera_from_dict
 from martian_cli.render import MapRequest, ObservationRequest, render
 
@@ -50,14 +51,37 @@ def _list(text: str | None, option: str) -> tuple[float, ...] | None:
             a, b, step = (float(v) for v in text.split(":"))
         except ValueError:
             raise UserError(f"{option} {text!r}: expected START:STOP:STEP, e.g. 0:360:22.5") from None
-        if step <= 0 or b <= a:
-            raise UserError(f"{option} {text!r}: need STOP > START and STEP > 0")
+        if not (math.isfinite(a) and math.isfinite(b) and 0 < step < math.inf and a < b):  # NaN fails too
+            raise UserError(f"{option} {text!r}: need finite START < STOP and STEP > 0")
         n = int(round((b - a) / step))
         return tuple(a + i * step for i in range(n) if a + i * step < b - 1e-9)
     try:
         return tuple(float(v) for v in text.split(","))
     except ValueError:
         raise UserError(f"{option} {text!r}: expected comma-separated degrees or START:STOP:STEP") from None
+
+
+# the flags of the DatasetConfig fields whose checks name them (`DatasetConfig.check`)
+DATASET_FLAGS = {"observations": "--n-obs", "altitude_m": "--alt", "yaw_deg": "--yaw", "pitch_deg": "--pitch",
+                 "roll_deg": "--roll", "obs_sun_el_deg": "--obs-el", "obs_sun_az_deg": "--obs-az",
+                 "map_sun_el_deg": "--map-el", "map_sun_az_deg": "--map-az", "bits": "--bits"}
+
+
+def _check_dataset_out(out_dir: Path) -> None:
+    """Refuse an --out that another command made: the render manifest would replace its manifest.json
+    (a triplets folder) or mix renders into it (a flight)."""
+    from geoloftr.triplets import FORMAT as TRIPLETS_FORMAT
+    from mbl.fly.flight import FLIGHT_JSON
+
+    if (out_dir / FLIGHT_JSON).is_file():
+        raise UserError(f"--out {out_dir} is a flight folder (mars-mbl fly); give a new folder for the renders")
+    try:
+        triplets = read_json(out_dir / "manifest.json").get("meta", {}).get("format") == TRIPLETS_FORMAT
+    except (OSError, ValueError, AttributeError):  # none, or damaged: a render dataset rebuilds its own
+        triplets = False
+    # parts/ is the triplets' own folder: it marks one whose manifest is damaged or not yet written
+    if triplets or (out_dir / "parts").is_dir():
+        raise UserError(f"--out {out_dir} is a triplets folder (make-triplets); give a new folder for the renders")
 
 
 def register(app: typer.Typer) -> None:
@@ -145,12 +169,13 @@ def register(app: typer.Typer) -> None:
         """Render a dataset: N sampled observations and a grid of maps (sun elevations x azimuths),
         deterministic for a seed, sharded across processes, resumable (manifest.json)."""
         cfg = dataset_config(
-            config, site=site, seed=seed, observations=n_obs, altitude_m=_range(alt, "--alt"),
+            config, DATASET_FLAGS, site=site, seed=seed, observations=n_obs, altitude_m=_range(alt, "--alt"),
             yaw_deg=_range(yaw, "--yaw"), pitch_deg=_range(pitch, "--pitch"), roll_deg=_range(roll, "--roll"),
             obs_sun_el_deg=_range(obs_el, "--obs-el"), obs_sun_az_deg=_range(obs_az, "--obs-az"),
             map_sun_el_deg=_list(map_el, "--map-el"), map_sun_az_deg=_list(map_az, "--map-az"),
             map_res_m=res, map_region=parse_floats(region, 4, "--region"), az_convention=az_convention,
             engine=engine, device=device, samples=samples, denoise=denoise, bits=bits)
+        _check_dataset_out(out_dir)
         check_writable(out_dir, "--out", folder=True)
         summary = render_dataset(out_dir, cfg, shard)
         out.print(f"shard {summary['shard'][0]}/{summary['shard'][1]}: rendered {summary['rendered']}, "

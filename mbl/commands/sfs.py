@@ -6,6 +6,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import typer
+from rich.markup import escape
 
 from martian_cli.sfs import SfsConfig
 from martian_cli.sfs_files import sfs_geotiff
@@ -42,7 +43,8 @@ def register(app: typer.Typer) -> None:
         suns = [parse_sun(s, "--map-sun", az_convention) for s in map_sun] if map_sun else None
         config = replace(SfsConfig(), model=model, sky=sky, iterations=iterations, tile_px=tile_px)
         summary = sfs_geotiff(map_path, dtm, out_path, maps=maps or (), map_suns=suns, config=config, shard=shard,
-                              show_progress=True)
+                              show_progress=True, warn=lambda m: console.print(f"[yellow]warning:[/] {escape(m)}",
+                                                                               highlight=False))
         if summary.get("already_done"):
             out.print(f"sfs: {summary['outputs']['elevation']} is already made from these inputs and settings; "
                       "delete it to make it again", highlight=False)
