@@ -12,11 +12,11 @@ import numpy as np
 import torch
 
 from martian_cli.errors import UserError
-from martian_cli.fileio import atomic_path, read_json
+from martian_cli.fileio import atomic_path, check_writable, read_json
 
 from . import warp
 from .preprocess import normalize_depth
-from .triplets import FORMAT, QUERY_ARRAYS, WINDOW_ARRAYS
+from .triplets import FORMAT, QUERY_ARRAYS, WINDOW_ARRAYS, not_triplets
 
 # I_C of a stored window: the product DTM's depth (what a flight has), or the renderer's true surface
 # (an oracle, `train --depth-input truth`: what a DTM that resolved every rock would give; never for flight)
@@ -52,12 +52,15 @@ class TripletDataset(torch.utils.data.Dataset):
         path = self.folder / "manifest.json"
         if not path.exists():
             raise UserError(f"{self.folder}: no manifest.json; make triplets with `mars-mbl make-triplets`")
-        manifest = read_json(path)
+        try:
+            manifest = read_json(path)
+        except (ValueError, UnicodeDecodeError) as exc:  # make-triplets rebuilds it from manifest.d/
+            raise UserError(f"{path}: not valid JSON ({exc}); rerun `mars-mbl make-triplets` with the same options "
+                            "to rebuild it") from None
         self.meta = manifest.get("meta", {})
         if self.meta.get("format") != FORMAT:
-            what = ("a `render dataset` folder" if "render" in self.meta else "not a triplets folder")
-            raise UserError(f"{self.folder}: {what} (its manifest.json is not of triplets); make triplets from it "
-                            f"first: mars-mbl make-triplets --renders {self.folder} --out TRIPLETS")
+            raise UserError(f"{self.folder}: {not_triplets(self.meta)}; make triplets from it first: mars-mbl "
+                            f"make-triplets --renders {self.folder} --out TRIPLETS")
         self.entries: list[dict] = []  # index, file, slot in file, manifest entry
         i = 0
         for key in sorted(manifest.get("items", {})):
@@ -70,6 +73,10 @@ class TripletDataset(torch.utils.data.Dataset):
             which = {"train": "training", "val": "held-out", "all": ""}[split]
             hint = "make some with mars-mbl make-triplets" if split == "all" else "make more, or change --val-fraction"
             raise UserError(f"{self.folder}: holds no {which + ' ' if which else ''}triplets; {hint}")
+        # refused up front, not at the first batch: every item carries sun0 (the query's sun), whatever the model
+        if any(e.get("query_sun") is None or e.get("map_sun") is None for e in self.entries):
+            raise UserError(f"{self.folder}: its triplets carry no suns (query_sun, map_sun): made before triplets "
+                            "recorded them; make them again with this version (mars-mbl make-triplets, a new --out)")
 
     def __len__(self) -> int:
         return len(self.entries)
@@ -106,6 +113,7 @@ class TripletDataset(torch.utils.data.Dataset):
 
 def inspect_triplet(folder: str | Path, index: int, out_png: str | Path, n_lines: int = 40) -> dict:
     """Picture of one triplet: query | window | depth, with ground-truth correspondences drawn."""
+    check_writable(out_png, "--out")
     ds = TripletDataset(folder, split="all")
     if not 0 <= index < len(ds):
         raise UserError(f"--index {index}: the folder holds triplets 0..{len(ds) - 1}")

@@ -1,6 +1,7 @@
 """The renders folder triplets are made from (`maps/`, `queries/`, as `mars-mbl render dataset` writes it):
 its queries (image, true depth, camera, pose, sun) and maps (image, product and true depth, sun, grid),
-every file they need checked, and a map's product depth over a window.
+every file they need checked (and, for a render dataset, that all it plans is rendered), and a map's
+product depth over a window.
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from martian_cli.dataset import DatasetConfig, map_suns
 from martian_cli.errors import UserError
 from martian_cli.fileio import read_json
 from martian_cli.frames import Grid, PinholeCamera
@@ -63,11 +65,42 @@ def _sun_of(meta: dict, path: Path) -> tuple[float, float]:
         raise UserError(f"{path}: no sun block (elevation_deg, azimuth_deg); re-render it with `mars-mbl render`") from None
 
 
+def check_rendered(folder: Path) -> None:
+    """Refuse a render dataset that its manifest.json shows unfinished: items its config plans that are
+    not rendered yet (shards still running, or stopped), or listed ones whose files are gone. Triplets of
+    the rest would train on a part of it without a word. A folder without manifest.json (`mars-mbl render`
+    frames) plans nothing to compare."""
+    path = folder / "manifest.json"
+    if not path.exists():
+        return
+    try:
+        manifest = read_json(path)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise UserError(f"{path}: not valid JSON ({exc}); rerun `mars-mbl render dataset` with the same options "
+                        "to rebuild it") from None
+    items = manifest.get("items", {})
+    config = manifest.get("meta", {}).get("config")
+    try:  # the maps and observations `render dataset` renders for this config
+        plan = DatasetConfig(observations=int(config["observations"]), az_convention=config["az_convention"],
+                             map_sun_el_deg=tuple(config["map_sun_el_deg"]),
+                             map_sun_az_deg=tuple(config["map_sun_az_deg"]))
+        planned = len(map_suns(plan)) + plan.observations
+    except (KeyError, TypeError, ValueError):  # no config (not made by `render dataset`): the listed items
+        planned = len(items)
+    gone = sum(not all((folder / f).is_file() for f in item.get("files", [])) for item in items.values())
+    missing = max(0, planned - len(items)) + gone
+    if missing:
+        raise UserError(f"{folder}: {missing} of the {max(planned, len(items))} maps and queries of this render "
+                        f"dataset are missing ({missing - gone} not rendered yet, {gone} listed but with files gone); "
+                        "finish them by rerunning `mars-mbl render dataset` with the same options (every shard)")
+
+
 def scan_renders(folder: str | Path) -> tuple[list[QueryRender], list[MapRender]]:
     """Queries and maps of a renders folder, sorted by id/name; every file they need checked."""
     folder = Path(folder)
     if not folder.is_dir():
         raise UserError(f"{folder}: no such renders folder; make one with `mars-mbl render dataset`")
+    check_rendered(folder)
     maps = []
     for js in sorted((folder / MAPS).glob("*.json")):
         name = js.stem

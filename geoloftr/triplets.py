@@ -9,12 +9,12 @@ from the folder `geoloftr.triplet_renders` reads; `geoloftr.triplet_dataset` rea
 
 On disk: `parts/part-NNNNNN.npz` (up to `per_file` triplets each: arrays `tKKK/<name>`, and the
 query's `query/<id>/<name>` once per file, as one query has a triplet for every window and map) and
-`manifest.json` (meta, and for each part its file and the index of its triplets: query, map, sun
-offset, overlap, window in map pixels, split). Triplet i is the i-th entry over parts in key order.
-Parts are the unit of work: a part holds a fixed, ordered slice of the (query, map) pairs, shard
-K/N makes the parts with index % N == K, a rerun skips parts already in the manifest, and every
-window is drawn from a generator seeded by (seed, query, map), so the output does not depend on
-sharding or interruptions.
+`manifest.json` (meta, with what the triplets are made from, and for each part its file and the index
+of its triplets: query, map, sun offset, query and map suns, overlap, window in map pixels, split).
+Triplet i is the i-th entry over parts in key order. Parts are the unit of work: a part holds a
+fixed, ordered slice of the (query, map) pairs, shard K/N makes the parts with index % N == K, a rerun
+skips parts already in the manifest, and every window is drawn from a generator seeded by (seed,
+query, map), so the output does not depend on sharding or interruptions.
 
 Arrays of one triplet (H x W the triplet size): image0, image1 (uint8), depth1 (float16, I_C: the
 PRODUCT depth of the window over its maximum, 0 in DTM holes: `geoloftr.preprocess`) and the ground-truth geometry of
@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import zipfile
 import zlib
 from pathlib import Path
@@ -35,8 +36,9 @@ import numpy as np
 from rich.console import Console
 
 from martian_cli.errors import UserError
-from martian_cli.fileio import Manifest, atomic_path, parse_shard, read_json
+from martian_cli.fileio import Manifest, atomic_path, check_writable, parse_shard, read_json
 from martian_cli.geotiff import read_dtm_cover
+from martian_cli.layout import MAPS
 from martian_cli.progress import progress_bar
 from martian_cli.relight_config import RelightConfig
 
@@ -48,6 +50,10 @@ FORMAT = "geoloftr-triplets/1"
 QUERY_ARRAYS = ("image0", "depth0")  # stored once per query and part file
 WINDOW_ARRAYS = ("image1", "depth1", "K0", "R_world_from_cam0", "center0", "truth_depth1", "res1", "origin1")
 ARRAY_NAMES = QUERY_ARRAYS + WINDOW_ARRAYS
+# --size per side: the models train on sizes down to 16 px (8 px leaves BatchNorm one coarse value), but
+# below 64 the 1/8 coarse grid keeps few cells off its border to match and ALIKED's 1/32 block under 2x2;
+# above 2048 a part of 256 triplets reaches gigabytes and a batch no longer fits a GPU
+SIZE_RANGE = (64, 2048)
 
 
 def _seed_of(*parts) -> list[int]:
@@ -88,15 +94,18 @@ def make_triplets(renders: str | Path | list, out: str | Path, *, size: tuple[in
     that folder its depth I_C (and the relit windows' elevation) instead of the render's product depth.
 
     Everything is checked before anything is written; a rerun resumes (parts already listed in the
-    manifest are skipped), and must use the same settings.
+    manifest are skipped), and must use the same settings and renders (the meta's `made_from`). A render
+    dataset that is not fully rendered is refused (`scan_renders`).
     """
     width, height = size
-    if width <= 0 or height <= 0 or width % 8 or height % 8:
-        raise UserError(f"--size {width}x{height}: width and height must be positive multiples of 8")
+    lo, hi = SIZE_RANGE
+    if not (lo <= width <= hi and lo <= height <= hi) or width % 8 or height % 8:
+        raise UserError(f"--size {width}x{height}: width and height must be multiples of 8 from {lo} to {hi} pixels")
     if not 0 < min_overlap <= 1:
         raise UserError(f"--min-overlap {min_overlap}: must lie in (0, 1]")
-    if windows_per_query < 1 or per_file < 1:
-        raise UserError("--windows-per-query and --per-file must be at least 1")
+    for option, value in (("--windows-per-query", windows_per_query), ("--per-file", per_file)):
+        if value < 1:
+            raise UserError(f"{option} {value}: must be at least 1")
     if not 0 <= val_fraction < 1:
         raise UserError(f"--val-fraction {val_fraction}: must lie in [0, 1)")
     if not 0 < altitude_range[0] <= altitude_range[1]:
@@ -114,7 +123,9 @@ def make_triplets(renders: str | Path | list, out: str | Path, *, size: tuple[in
     if dtms and len(dtms) != len(folders):
         raise UserError(f"--dtm was given {len(dtms)} times for {len(folders)} --renders folders: give one per folder, "
                         "in the same order")
-    pairs = []
+    out = check_writable(out, "--out", folder=True)
+    old = _existing_triplets(out)
+    pairs, names = [], {"queries": [], "maps": []}
     for i, folder in enumerate(folders):
         queries, maps = scan_renders(folder)
         if dtms:
@@ -122,6 +133,8 @@ def make_triplets(renders: str | Path | list, out: str | Path, *, size: tuple[in
         if len(folders) > 1:
             queries = [dataclasses.replace(q, id=f"{folder.resolve().name}/{q.id}") for q in queries]
             maps = [dataclasses.replace(m, name=f"{folder.resolve().name}/{m.name}") for m in maps]
+        names["queries"] += [q.id for q in queries]
+        names["maps"] += [m.name for m in maps]
         for q in queries:
             mine = []
             for m in maps:
@@ -133,11 +146,10 @@ def make_triplets(renders: str | Path | list, out: str | Path, *, size: tuple[in
             pairs += mine
     if not pairs:
         raise UserError(f"--sun-offsets {sun_offsets!r} leaves no (query, map) pair; widen it")
-    out = Path(out)
     meta = {"format": FORMAT, "size": [width, height], "windows_per_query": windows_per_query,
             "min_overlap": min_overlap, "sun_offsets": [list(el_r), list(az_r)],
             "altitude_range": list(altitude_range), "seed": seed, "val_fraction": val_fraction,
-            "per_file": per_file}
+            "per_file": per_file, "made_from": _made_from(names)}
     if maps_per_query is not None or len(folders) > 1:  # recorded only when used: older folders still resume
         meta["renders"] = [str(f) for f in folders]
         meta["maps_per_query"] = maps_per_query
@@ -145,7 +157,7 @@ def make_triplets(renders: str | Path | list, out: str | Path, *, size: tuple[in
         meta["dtm"] = [str(d) for d in dtms]
     if relight:  # recorded only when on, so folders made before the option still resume
         meta["relight"] = {"enabled": True, "config": dataclasses.asdict(RelightConfig())}
-    done = _check_resume(out, meta)
+    done = _check_resume(out, old, meta)
     held_out = val_queries([q.id for q, _, _ in pairs], val_fraction)
 
     per_part = max(1, per_file // windows_per_query)
@@ -225,25 +237,71 @@ def _write_array(zf: zipfile.ZipFile, name: str, arr: np.ndarray) -> None:
 _console = Console(stderr=True)  # resume notices, beside the progress bar
 
 
-def _check_resume(out: Path, meta: dict) -> set[str]:
-    """Parts already made (by any shard); refuse to mix triplets of other settings into `out`."""
+def not_triplets(meta: dict) -> str:
+    """What a folder whose manifest.json is not of triplets is, by its meta (for messages)."""
+    if {"site", "config"} <= set(meta):  # what `render dataset` records
+        return "a render dataset (its manifest.json lists renders)"
+    return "not a triplets folder (its manifest.json is not of triplets)"
+
+
+def _made_from(names: dict[str, list[str]]) -> dict:
+    """What the triplets are made from: the number of queries and maps, and a digest of their names
+    (folder-prefixed with several --renders), so that a rerun on renders that changed is refused."""
+    digest = hashlib.sha1(json.dumps({k: sorted(v) for k, v in names.items()}).encode()).hexdigest()
+    return {"queries": len(names["queries"]), "maps": len(names["maps"]), "names_sha1": digest}
+
+
+def _existing_triplets(out: Path) -> dict | None:
+    """The manifest of the triplets `out` already holds (None: none yet). A folder another command made
+    is refused before any work: its files must neither mix with triplets nor be deleted as theirs."""
+    if (out / MAPS).is_dir():
+        raise UserError(f"--out {out} is a render dataset (it has {MAPS}/); give a new folder for the triplets")
     path = out / "manifest.json"
     if not path.exists():
         # an interrupted first run leaves only parts/ (unfinished files under temporary names): resumable
         if out.exists() and {p.name for p in out.iterdir()} - {"parts", "manifest.d"}:
             raise UserError(f"{out}: exists and is not a triplets folder; choose a new --out")
+        return None
+    try:
+        old = read_json(path)
+    except (ValueError, UnicodeDecodeError) as exc:
+        # as `render dataset` does for its own: manifest.json is only the merge of the shards' files
+        if not any((out / "manifest.d").glob("*.json")):
+            raise UserError(f"{path}: not valid JSON ({exc}) and there is no manifest.d/ to rebuild it from; "
+                            "give a new --out") from None
+        try:
+            old = Manifest(out).merge()
+        except (ValueError, UnicodeDecodeError) as exc2:
+            raise UserError(f"{path}: not valid JSON, and a file of manifest.d/ it is rebuilt from is not either "
+                            f"({exc2}); give a new --out") from None
+    if old.get("meta", {}).get("format") != FORMAT:
+        raise UserError(f"--out {out} is {not_triplets(old.get('meta', {}))}; give a new folder for the triplets")
+    return old
+
+
+def _check_resume(out: Path, old: dict | None, meta: dict) -> set[str]:
+    """Parts already made (by any shard) of the triplets manifest `old` (None: none); refuse to mix triplets
+    of other settings or other renders into `out`."""
+    if old is None:
         return set()
-    old = read_json(path)
-    if old.get("meta") != meta:
+    old_meta = old.get("meta", {})
+    if old_meta != meta:
         items = old.get("items", {})
         if not any(item.get("triplets") for item in items.values() if isinstance(item, dict)):
             # a run that made no triplet leaves nothing to keep: start afresh with these settings
             files = [out / item["file"] for item in items.values() if isinstance(item, dict) and item.get("file")]
-            for f in [*files, path, *sorted((out / "manifest.d").glob("*.json"))]:
+            for f in [*files, out / "manifest.json", *sorted((out / "manifest.d").glob("*.json"))]:
                 f.unlink(missing_ok=True)
             return set()
-        old_meta = old.get("meta", {})
         differ = sorted(k for k in set(meta) | set(old_meta) if meta.get(k) != old_meta.get(k))
+        if differ == ["made_from"]:
+            then, now = old_meta.get("made_from"), meta["made_from"]
+            if then is None:  # a rerun could add nothing to triplets of other renders, without a word
+                raise UserError(f"{out}: holds triplets made before make-triplets recorded the renders they are of, "
+                                "so a rerun cannot check they are these; give a new --out")
+            raise UserError(f"{out}: holds triplets made from other renders ({then['queries']} queries and "
+                            f"{then['maps']} maps then, {now['queries']} and {now['maps']} now, or other names); "
+                            "give a new --out for triplets of these renders")
         raise UserError(f"{out}: holds triplets made with other settings ({', '.join(differ)} differ); use a new "
                         "--out or the same options")
     done = set()

@@ -6,9 +6,22 @@ from pathlib import Path
 
 import typer
 
+from geoloftr.triplets import SIZE_RANGE, make_triplets
 from martian_cli.errors import UserError
+from martian_cli.layout import SITE_JSON
 
 from .common import out, parse_floats, parse_size, user_errors
+
+
+def _check_out(out_dir: Path) -> None:
+    """Refuse an --out that another command made (the library refuses render datasets and any other
+    folder too, but cannot name these)."""
+    from mbl.fly.flight import FLIGHT_JSON
+
+    if (out_dir / FLIGHT_JSON).is_file():
+        raise UserError(f"--out {out_dir} is a flight folder (mars-mbl fly); give a new folder for the triplets")
+    if (out_dir / SITE_JSON).is_file():
+        raise UserError(f"--out {out_dir} is a site folder ({SITE_JSON}); give a new folder for the triplets")
 
 
 def register(app: typer.Typer) -> None:
@@ -25,7 +38,8 @@ def register(app: typer.Typer) -> None:
         min_overlap: float = typer.Option(0.25, help="Fraction in (0, 1] of each window's ground area that the "
                                                      "query footprint must cover."),
         windows_per_query: int = typer.Option(2, help="Windows per query and map (count)."),
-        size: str = typer.Option("640x480", help="Triplet image size WIDTHxHEIGHT in pixels, multiples of 8."),
+        size: str = typer.Option("640x480", help="Triplet image size WIDTHxHEIGHT in pixels: multiples of 8 from "
+                                                 f"{SIZE_RANGE[0]} to {SIZE_RANGE[1]} per side."),
         sun_offsets: str = typer.Option(None, help="Keep (query, map) pairs whose sun offset (map minus query) lies "
                                                    "in ELMIN:ELMAX,AZMIN:AZMAX degrees; AZ bounds the absolute "
                                                    "azimuth difference, 0-180. Default: all pairs."),
@@ -49,7 +63,6 @@ def register(app: typer.Typer) -> None:
     ):
         """Make training triplets from rendered maps and queries, or draw one with --inspect."""
         from geoloftr.triplet_dataset import inspect_triplet  # torch loads only when used
-        from geoloftr.triplets import make_triplets
 
         if inspect is not None and renders:
             raise UserError("give either --renders (make triplets) or --inspect (draw one), not both")
@@ -60,7 +73,8 @@ def register(app: typer.Typer) -> None:
             return
         if not renders:
             raise UserError("give --renders DATASET/ to make triplets, or --inspect TRIPLETS/ to draw one")
-        width, height = parse_size(size, "--size", multiple=8)
+        _check_out(out_path)
+        width, height = parse_size(size, "--size")  # make_triplets checks the multiples of 8 and the range
         alt = parse_floats(altitude_range, 2, "--altitude-range")
         info = make_triplets(renders, out_path, size=(width, height), windows_per_query=windows_per_query,
                              min_overlap=min_overlap, sun_offsets=sun_offsets, altitude_range=alt, seed=seed,
