@@ -138,7 +138,7 @@ if [ "$STAGE" = sunlit ] || [ "$STAGE" = sunlit-plain ]; then  # Geo-LoFTR from 
     --lr 1e-4 --backbone-lr-scale 0.3 --warmup 10 --val-every 50 --ckpt-every 25 &
   wait
 fi
-if want ship; then  # model only: the stage-2 pair at its step 300 (stage 3 did not beat it: docs/models.md), and
+if want ship; then  # model only: the plain pair (the stage-2 pair at its step 300, stage 3 did not beat it: docs/models.md), and
   # for map windows relit to the query's sun the tuned pair at its best validation (step 200 of both; after
   # `relit` and `tuned`), else the relit pair; the Geo-LoFTR of `sunlit` where it was trained
   relit_geo=geoloftr-relit/last relit_loftr=loftr-relit/last
@@ -146,7 +146,12 @@ if want ship; then  # model only: the stage-2 pair at its step 300 (stage 3 did 
   # session 13: the relit Geo-LoFTR is the one whose depth branch is lit by the query's sun (after `sunlit`: it
   # localized 36 of 40 on the benchmark's sun-az offsets against the tuned one's 29); the LoFTR stays the tuned one
   [ -f "$R/geoloftr-sunlit/last.pt" ] && relit_geo=geoloftr-sunlit/last
-  for ship in "geoloftr-ft/step300 geoloftr_aliked plain" "loftr-ft/step300 loftr_aliked plain" \
+  # session 14: the plain pair is the sunlit-plain ablation (after `sunlit-plain`: its Geo-LoFTR localized 7 of 40
+  # sun-az offsets within 1 m where its twin and the stage-2 pair got 0, both 8 of 8 at the same sun)
+  plain_geo=geoloftr-ft/step300 plain_loftr=loftr-ft/step300
+  [ -f "$R/geoloftr-sunlit-plain/last.pt" ] && [ -f "$R/loftr-sunlit-plain-twin/last.pt" ] && \
+    plain_geo=geoloftr-sunlit-plain/last plain_loftr=loftr-sunlit-plain-twin/last
+  for ship in "$plain_geo geoloftr_aliked plain" "$plain_loftr loftr_aliked plain" \
               "$relit_geo geoloftr_aliked_relit relit" "$relit_loftr loftr_aliked_relit relit"; do
     read -r run name input <<< "$ship"
     [ -f "$R/$run.pt" ] || continue

@@ -238,8 +238,9 @@ def test_a_learned_matcher_on_relit_windows_takes_the_weights_trained_on_them(li
     if shipped_checkpoint("geoloftr", relit=True) == shipped_checkpoint("geoloftr"):
         pytest.skip("no relit geoloftr weights ship")
     cfg = LocalizeConfig(search_size_m=40.0)  # one window: this is about which weights run
+    # the shipped plain Geo-LoFTR shades the DTM by the query's sun (since session 14), so it needs one too
     plain = localize(lit.query, lit.map, dtm=lit.dtm, matcher="geoloftr", yaw_prior_deg=20.0, config=cfg,
-                     prior=tuple(lit.C[:2]))
+                     prior=tuple(lit.C[:2]), query_sun=QUERY_SUN if make_matcher("geoloftr").needs_sun else None)
     relit = localize(lit.query, lit.map, dtm=lit.dtm, matcher="geoloftr", yaw_prior_deg=20.0, config=cfg,
                      prior=tuple(lit.C[:2]), relight=True, query_sun=QUERY_SUN)
     assert plain["weights"].endswith("geoloftr_aliked.pt") and relit["weights"].endswith("geoloftr_aliked_relit.pt")
