@@ -11,7 +11,7 @@
 from __future__ import annotations
 
 import os
-import pickle
+import re
 from pathlib import Path
 
 import torch
@@ -34,9 +34,20 @@ def _torch_load(path: str | os.PathLike):
         raise UserError(f"checkpoint {path} does not exist")
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise UserError(f"{path} is not a checkpoint torch can load safely (weights_only): {first}") from None
+    except Exception as exc:  # the weights-only unpickler raises whatever the bytes provoke: KeyError, OSError...
+        raise UserError(f"{path} is not a checkpoint torch can load safely (weights_only): "
+                        f"{_why_unloadable(path, exc)}") from None
+
+
+def _why_unloadable(path: Path, exc: Exception) -> str:
+    """Why torch could not load `path`, in our words: torch's own text advises loading with
+    weights_only=False, which would run whatever code the file holds."""
+    found = re.search(r"GLOBAL (\S+) was not an allowed global", str(exc))
+    if found:
+        return f"it holds {found[1]}, a class a weights-only load refuses (unpickling it could run code)"
+    if path.stat().st_size == 0:
+        return "the file is empty"
+    return "the file is cut short, damaged or not a PyTorch file"
 
 
 def load_public_loftr(path: str | os.PathLike) -> dict[str, Tensor]:

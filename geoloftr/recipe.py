@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -12,7 +13,7 @@ import torch
 from martian_cli.errors import UserError
 
 from .checkpoints import GEO_PREFIXES
-from .config import get_config
+from .config import CONFIGS, get_config
 from .triplet_dataset import DEPTH_INPUTS
 
 # The public outdoor LoFTR decays by 0.5 at epochs 8, 12, 16, 20, 24 of 30: the same fractions of the run.
@@ -68,7 +69,9 @@ class TrainConfig:
     amp: bool = True  # mixed precision (GPU only)
     progress: bool = True
 
-    def check(self) -> None:
+    def check(self, new_run: bool = True) -> None:
+        """Refuse bad settings; `new_run` False: a resumed run's saved ones, whose options that act on
+        nothing were accepted when it started (refusing them now would strand the run)."""
         for name in ("steps", "batch", "val_every", "ckpt_every", "val_max"):
             if getattr(self, name) <= 0:
                 raise UserError(f"--{name.replace('_', '-')} {getattr(self, name)}: must be a positive integer")
@@ -102,9 +105,34 @@ class TrainConfig:
             raise UserError(f"--workers {self.workers}: must be >= 0")
         if self.stop_at is not None and self.stop_at <= 0:
             raise UserError(f"--stop-at {self.stop_at}: must be a positive step")
-        get_config(self.config)  # unknown names fail here, before anything is written
+        model_config = get_config(self.config)  # unknown names fail here, before anything is written
         if self.model not in ("geoloftr", "loftr"):
             raise UserError(f"--model {self.model!r}: choose geoloftr or loftr")
+        if new_run:
+            self._check_options_act(model_config)
+
+    def _check_options_act(self, model_config) -> None:
+        """Refuse options that would change nothing for this model and config: a run that silently
+        ignores one is not the run its command line describes."""
+        if self.model == "loftr":
+            if model_config.depth_backbone != "resnet":
+                # the config that differs only there is the one a LoFTR means (aliked-sunlit: aliked-tuned)
+                twin = next((n for n, c in CONFIGS.items() if dataclasses.replace(c, name="") ==
+                             dataclasses.replace(model_config, name="", depth_backbone="resnet")), None)
+                raise UserError(f"--config {self.config} sets Geo-LoFTR's depth branch "
+                                f"({model_config.depth_backbone}), which --model loftr lacks"
+                                + (f"; use --config {twin}, the same model without it" if twin else ""))
+            if self.geo_lr_scale != 1.0:
+                raise UserError("--geo-lr-scale needs --model geoloftr: LoFTR has no depth branch or mergers")
+            if self.gate_lr is not None:
+                raise UserError("--gate-lr needs --model geoloftr: LoFTR has no merger gates")
+        if self.gate_lr is not None and not model_config.merger_residual:
+            raise UserError(f"--gate-lr: the mergers of --config {self.config} have no gates (they replace the map "
+                            "features); gated configs: " + ", ".join(n for n, c in CONFIGS.items() if c.merger_residual))
+        tuned = [n for n, c in CONFIGS.items() if c.backbone == "aliked" and c.backbone_train == "all"]
+        if self.backbone_lr_scale != 1.0 and self.config not in tuned:
+            raise UserError(f"--backbone-lr-scale acts on pretrained ALIKED blocks in training; --config {self.config} "
+                            f"trains none: use one of {', '.join(tuned)}")
 
 
 # Settings that only steer this invocation; everything else of a resumed run comes from its checkpoint.

@@ -263,22 +263,32 @@ def _resume_settings(cfg: TrainConfig, last: Path) -> tuple[TrainConfig, dict | 
         return cfg, None
     if not last.exists():
         return cfg, None
-    ckpt = read_checkpoint(last)
-    state = ckpt.get("extra", {}).get("train")
-    if not isinstance(state, dict):
-        raise UserError(f"{last} has no training state to resume from; start a new --out")
-    saved = state["config"]
+    ckpt = read_run(last)
+    saved = ckpt["extra"]["train"]["config"]
     cfg = TrainConfig(**{**saved, **{k: getattr(cfg, k) for k in RUNTIME_FIELDS}})
     return cfg, ckpt
+
+
+def read_run(last: Path) -> dict:
+    """The checkpoint a --resume continues from (a run's last.pt), with its training state in
+    extra['train']; one that cannot be read says how to go on without it."""
+    try:
+        ckpt = read_checkpoint(last)
+    except UserError as exc:  # a power cut, a full disk or a copy cut short: only last.pt holds the state
+        best = last.with_name("best.pt")
+        instead = f"start a new --out with --init {best}" if best.exists() else "start the run again in a new --out"
+        raise UserError(f"--resume: {exc}; the run cannot continue from it: {instead}") from None
+    if not isinstance(ckpt.get("extra", {}).get("train"), dict):
+        raise UserError(f"{last} has no training state to resume from; start a new --out")
+    return ckpt
 
 
 def train(cfg: TrainConfig) -> dict:
     """Train (or resume) a run; returns {'rank', 'step', 'stopped', 'last', 'best', 'best_precision_3px',
     'val' (last validation), 's_per_step' (median)}."""
-    cfg.check()
     out = Path(cfg.out)
     cfg, ckpt = _resume_settings(cfg, out / "last.pt")
-    cfg.check()
+    cfg.check(new_run=ckpt is None)  # the settings it runs with: a resumed run's are its saved ones
     ds, train_idx, val_idx = _datasets(cfg)
     train_set, val_set = Subset(ds, train_idx), Subset(ds, val_idx)
 

@@ -230,6 +230,7 @@ def test_relit_variant_resumes(relit):
     (["--experiment", "sun-el", "--matchers", "sift", "--queries", "0"], "at least 1 query"),
     (["--experiment", "sun-el", "--weights", "geoloftr"], "MATCHER=CHECKPOINT"),
     (["--experiment", "sun-el", "--weights", "geoloftr=a.pt", "--weights", "geoloftr=b.pt"], "given twice"),
+    (["--experiment", "sun-el", "--matchers", "sift", "--weights", "loftr=x.pt"], "loftr is not among --matchers sift"),
     (["--experiment", "sun-el", "--conditions", "el3"], "no condition 'el3'"),
     (["--experiment", "sun-el", "--protocol", "huge"], "unknown protocol"),
     (["--experiment", "sun-el", "--site-seed", "7"], "seeds below 100 are for training"),
@@ -461,12 +462,55 @@ def test_depth_use_measures_what_the_mergers_take_from_the_depth(tmp_path):
         depth_use(tmp_path / "loftr.pt", tmp_path / "no-triplets")
 
 
-def test_a_summary_names_the_weights_a_run_chose():
-    """The "Made by" line reproduces the shipped weights only; a run with --weights says which it took."""
-    from mbl.bench.report import _weights_lines
-    from mbl.matchers import shipped_weights
+def test_a_summary_names_each_checkpoint_and_its_command_line_the_weights(results, tmp_path):
+    """Found by probing: a run with `--weights geoloftr=<the relit shipped file>` wrote a summary that named
+    no checkpoint, and a "Made by" line without --weights that its own folder then refused."""
+    from mbl.bench.report import write_report
+    from mbl.matchers.loftr import shipped_checkpoint
 
-    rows = [{"matcher": "geoloftr+relight", "weights": "runs/geo/best.pt"}, {"matcher": "sift", "weights": None}]
-    rows += [{"matcher": "loftr", "weights": str(w)} for w in shipped_weights()]
-    assert _weights_lines(rows) == ["- Weights (`--weights`): geoloftr+relight: runs/geo/best.pt."]
-    assert _weights_lines(rows[1:]) == []
+    chosen, relit = "runs/geo/best.pt", str(shipped_checkpoint("geoloftr", relit=True))
+    folder = tmp_path / "sun-el"
+    shutil.copytree(results[0] / "sun-el", folder)
+    config = json.loads((folder / "config.json").read_text())
+    extra = {"geoloftr": chosen, "geoloftr+relight": chosen, "loftr+relight": str(shipped_checkpoint("loftr", True))}
+    writer = RowWriter(folder, "0-of-1")
+    for row in read_rows(folder):
+        for name, weights in extra.items():
+            writer.add({**row, "matcher": name, "weights": weights})
+    config["matchers"].update({name: f"{name}:id" for name in extra})
+    (folder / "config.json").write_text(json.dumps(config))
+    summary = Path(write_report(folder, [folder], get_experiment("sun-el"))["summary"]).read_text()
+    made_by = next(line for line in summary.splitlines() if line.startswith("Made by:"))
+    # one --weights serves a matcher's variants; the shipped defaults need none
+    assert f"--weights geoloftr={chosen} --out" in made_by and made_by.count("--weights") == 1, made_by
+    assert (f"- Checkpoints: geoloftr: {chosen} (--weights); geoloftr+relight: {chosen} (--weights); "
+            "loftr+relight: shipped loftr_aliked_relit.pt.") in summary
+    # the relit shipped file given for the plain matcher: named, and given on the line (its default is the plain one)
+    for row in read_rows(folder):
+        if row["matcher"].startswith("geoloftr"):
+            writer.add({**row, "weights": relit})
+    summary = Path(write_report(folder, [folder], get_experiment("sun-el"))["summary"]).read_text()
+    assert f"--weights geoloftr={relit} --out" in summary and f"geoloftr: {relit} (--weights)" in summary
+    assert "geoloftr+relight: shipped geoloftr_aliked_relit.pt" in summary and "sift:" not in summary
+
+
+@pytest.mark.parametrize("command", [["val", "--weights", "a=b.pt", "--triplets", "p=t"],
+                                     ["sun-val", "--triplets", "t", "--matcher", "sift"],
+                                     ["accuracy", "--experiment", "sun-el", "--matchers", "sift"]])
+def test_out_naming_a_file_is_refused_before_any_work(monkeypatch, tmp_path, command):
+    """Found by probing: tracebacks, bench val's after all its scoring."""
+    import mbl.bench.accuracy
+    import mbl.bench.sunval
+    import mbl.bench.val
+
+    def started(*a, **k):
+        raise AssertionError("the work started before the check")
+
+    for mod, name in ((mbl.bench.val, "run_val"), (mbl.bench.sunval, "run_sun_val"),
+                      (mbl.bench.accuracy, "run_accuracy")):
+        monkeypatch.setattr(mod, name, started)
+    (tmp_path / "afile").write_text("x\n")
+    res = runner.invoke(app, ["bench", *command, "--out", str(tmp_path / "afile")])
+    assert res.exit_code == 2, res.output
+    assert f"--out {tmp_path / 'afile'}: is a file; give a folder" in res.output
+    assert len(res.output.strip().splitlines()) == 1 and (tmp_path / "afile").read_text() == "x\n"

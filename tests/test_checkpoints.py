@@ -114,3 +114,24 @@ def test_own_checkpoint_round_trip(tmp_path, cls):
     assert torch.equal(a["mkpts1"], b["mkpts1"])
     with pytest.raises(UserError, match="not geoloftr|not loftr"):
         load_model(path, kind="loftr" if cls is GeoLoFTR else "geoloftr")
+
+
+def test_every_unloadable_file_is_one_line_naming_it(tmp_path):
+    """Found by probing: a text file (KeyError) or a cut-short checkpoint (OSError) escaped as tracebacks
+    from torch's weights-only unpickler; no message may pass on torch's advice to load unsafely."""
+    good = tmp_path / "good.pt"
+    save_checkpoint(good, LoFTR(get_config("tiny")), "tiny")
+    data = good.read_bytes()
+    files = {"text.pt": b"hello\n", "cut.pt": data[:len(data) // 2], "junk.pt": bytes(range(256)) * 20,
+             "empty.pt": b"", "map.json": b'{"sun": {"elevation_deg": 30}}'}
+    for name, content in files.items():
+        (tmp_path / name).write_bytes(content)
+        for load in (read_checkpoint, state_dict_from_file, load_public_loftr):
+            with pytest.raises(UserError) as err:
+                load(tmp_path / name)
+            text = str(err.value)
+            assert str(tmp_path / name) in text and "not a checkpoint torch can load safely" in text, text
+            assert "\n" not in text and "weights_only set to False" not in text and "miniz" not in text, text
+    torch.save({"cfg": argparse.Namespace(lr=0.008)}, tmp_path / "obj.pt")
+    with pytest.raises(UserError, match=r"holds argparse\.Namespace, a class a weights-only load refuses"):
+        read_checkpoint(tmp_path / "obj.pt")

@@ -291,11 +291,31 @@ def _cli(args: list[str]):
     (["--map-image-dropout", "1"], "--map-image-dropout 1.0: must lie in [0, 1)"),
     (["--model", "loftr", "--map-image-dropout", "0.5"], "needs --model geoloftr"),
     (["--ungated-dropout"], "--ungated-dropout acts on the windows --map-image-dropout blanks"),
+    # options that would act on nothing for the model or config (found by probing)
+    (["--model", "loftr", "--config", "aliked-sunlit"], "which --model loftr lacks; use --config aliked-tuned"),
+    (["--model", "loftr", "--geo-lr-scale", "10"], "--geo-lr-scale needs --model geoloftr"),
+    (["--model", "loftr", "--config", "aliked", "--gate-lr", "0.01"], "--gate-lr needs --model geoloftr"),
+    (["--config", "tiny", "--gate-lr", "0.01"], "--config tiny have no gates"),
+    (["--config", "tiny", "--backbone-lr-scale", "0.1"], "--config tiny trains none: use one of aliked-tuned,"),
+    (["--config", "aliked", "--backbone-lr-scale", "0.1"], "--config aliked trains none"),
 ])
 def test_bad_options(triplets, tmp_path, extra, message):
     res = _cli(["--triplets", str(triplets), "--out", str(tmp_path / "r"), *extra])
     assert res.exit_code == 2 and message in res.output and "Traceback" not in res.output
-    assert not (tmp_path / "r").exists()
+    assert len(res.output.strip().splitlines()) == 1 and not (tmp_path / "r").exists()
+
+
+def test_options_that_act_on_nothing_do_not_strand_a_run_that_has_them():
+    """A run started before they were refused resumes with its saved settings."""
+    TrainConfig(triplets="t", out="o", model="loftr", gate_lr=0.01).check(new_run=False)
+    TrainConfig(triplets="t", out="o", config="aliked-tuned", backbone_lr_scale=0.3, gate_lr=0.01).check()
+
+
+def test_out_naming_a_file_is_refused_before_any_work(triplets, tmp_path):
+    (tmp_path / "afile").write_text("x\n")
+    res = _cli(["--triplets", str(triplets), "--out", str(tmp_path / "afile"), "--config", "tiny"])
+    assert res.exit_code == 2 and "--out" in res.output and "is a file; give a folder" in res.output, res.output
+    assert len(res.output.strip().splitlines()) == 1 and (tmp_path / "afile").read_text() == "x\n"
 
 
 def test_bad_folders(triplets, tmp_path):
@@ -329,6 +349,25 @@ def test_unreadable_init(triplets, tmp_path):
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(UserError, match="not a checkpoint torch can load"):
         train(tiny_run(triplets, tmp_path / "r", init=str(tmp_path / "junk.pt")))
+    (tmp_path / "text.pt").write_text("hello\n")  # found by probing: a KeyError traceback
+    res = _cli(["--triplets", str(triplets), "--out", str(tmp_path / "r"), "--config", "tiny", "--init",
+                str(tmp_path / "text.pt")])
+    assert res.exit_code == 2 and f"{tmp_path / 'text.pt'} is not a checkpoint" in res.output, res.output
+    assert len(res.output.strip().splitlines()) == 1 and not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("damage", ["cut", "junk"])
+def test_resume_from_a_damaged_last_checkpoint_says_what_to_do(triplets, tmp_path, damage):
+    """Found by probing: a last.pt cut short (OSError) or overwritten with junk (KeyError) gave tracebacks."""
+    train(tiny_run(triplets, tmp_path / "run", steps=2, val_every=2, ckpt_every=2))
+    last = tmp_path / "run/last.pt"
+    data = last.read_bytes()
+    last.write_bytes(data[:len(data) // 2] if damage == "cut" else bytes(range(256)) * 40)
+    before = {p.name: p.read_bytes() for p in (tmp_path / "run").iterdir() if p.is_file()}
+    res = _cli(["--triplets", str(triplets), "--out", str(tmp_path / "run"), "--config", "tiny", "--resume"])
+    assert res.exit_code == 2 and len(res.output.strip().splitlines()) == 1, res.output
+    assert f"{last} is not a checkpoint" in res.output and f"--init {tmp_path / 'run/best.pt'}" in res.output
+    assert {p.name: p.read_bytes() for p in (tmp_path / "run").iterdir() if p.is_file()} == before
 
 
 class _Oracle(torch.nn.Module):
@@ -451,7 +490,46 @@ def test_resume_with_another_step_count_is_refused_not_ignored(triplets, tmp_pat
     save_checkpoint(run / "last.pt", build_model("loftr", get_config("tiny")), "tiny",
                     extra={"train": {"config": {"steps": 6}}})
     res = _cli(["--triplets", str(triplets), "--out", str(run), "--resume", "--steps", "8"])
-    assert res.exit_code == 2 and "was set to 6 steps" in res.output and len(res.output.strip().splitlines()) == 1
+    assert res.exit_code == 2 and "was set to --steps 6" in res.output and len(res.output.strip().splitlines()) == 1
+
+
+def _resumed(monkeypatch, triplets, run, *options):
+    """`train --resume` with `options` on the run in `run`: the CLI's result, and the config it handed train()."""
+    import geoloftr.train as train_mod
+
+    handed = []
+
+    def fake_train(cfg):
+        handed.append(cfg)
+        return {"rank": 1}  # another process's: the CLI prints nothing
+
+    monkeypatch.setattr(train_mod, "train", fake_train)
+    return _cli(["--triplets", str(triplets), "--out", str(run), "--resume", *options]), handed
+
+
+@pytest.mark.parametrize("options, message", [
+    (["--lr", "0.5"], "--lr 0.5: the run in {run} was set to --lr 0.002"),
+    (["--config", "aliked"], "--config aliked: the run in {run} was set to --config tiny"),
+    (["--model", "geoloftr"], "--model geoloftr: the run in {run} was set to --model loftr"),
+    (["--lr", "0.002", "--batch", "4", "--no-augment"], "--batch 4, --no-augment: the run in {run} was set to "
+                                                         "--batch 2, --augment and resumes with its saved settings; "
+                                                         "drop them"),
+    (["--gate-lr", "0.01"], "--gate-lr 0.01: the run in {run} was set to no --gate-lr"),
+])
+def test_resume_with_other_settings_is_refused_not_ignored(triplets, tmp_path, monkeypatch, options, message):
+    """Found by probing: `--resume --lr 0.5 --config aliked --batch 4` resumed the tiny run at its own rate."""
+    run = tmp_path / "run"
+    run.mkdir()
+    saved = dataclasses.asdict(tiny_run(triplets, run, model="loftr"))
+    save_checkpoint(run / "last.pt", build_model("loftr", get_config("tiny")), "tiny", extra={"train": {"config": saved}})
+    res, handed = _resumed(monkeypatch, triplets, run, *options)
+    assert res.exit_code == 2 and message.format(run=run) in res.output, res.output
+    assert len(res.output.strip().splitlines()) == 1 and not handed
+    # the same values as the run's (the same command plus --resume), or none, resume it; runtime options may change
+    for same in (["--model", "loftr", "--config", "tiny", "--lr", "0.002", "--batch", "2", "--augment",
+                  "--steps", "8", "--workers", "1", "--stop-at", "4"], []):
+        res, handed = _resumed(monkeypatch, triplets, run, *same)
+        assert res.exit_code == 0 and len(handed) == 1, res.output
 
 
 @pytest.mark.parametrize("checkpointed", [True, False])

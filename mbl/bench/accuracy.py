@@ -189,6 +189,10 @@ def check_matchers(names: list[str], weights: dict[str, str]) -> None:
         raise UserError(f"--matchers {','.join(names)} names a matcher twice")
     if not names:
         raise UserError("no matchers to run; name some with --matchers")
+    unused = [name for name in weights if name not in {split_variant(n)[0] for n in names}]
+    if unused:  # most likely a typo in one of the two options
+        raise UserError(f"--weights {unused[0]}=...: {unused[0]} is not among --matchers {','.join(names)}; add it "
+                        "there or drop the option")
 
 
 # -------------------------------------------------------------------------------------------- run

@@ -7,6 +7,7 @@ import dataclasses
 import io
 import json
 import math
+import shlex
 from pathlib import Path
 
 import numpy as np
@@ -50,16 +51,20 @@ def write_errors_csv(path: Path, rows: list[dict], fields: tuple[str, ...]) -> N
         tmp.write_text(buf.getvalue())
 
 
-def command_of(config: dict, out: Path, experiment: str, conditions: tuple[str, ...] = ()) -> str:
+def command_of(config: dict, out: Path, experiment: str, conditions: tuple[str, ...] = (),
+               weights: dict[str, str] | None = None) -> str:
     """The command line that reproduces a results folder (the protocol's overrides, if any, noted);
-    `conditions`: the folder's, named unless they are all of the experiment's."""
+    `conditions`: the folder's, named unless they are all of the experiment's; `weights`: the
+    checkpoints its run chose (`weights_options`)."""
     p = config["protocol"]
     named = json.loads(json.dumps(PROTOCOLS[p["name"]].to_dict()))  # as stored: tuples become lists
     overrides = sorted(k for k in p if k not in ("queries", "site_seed") and p[k] != named[k])
     seed = f"--site-seed {p['site_seed']} " if p["site_seed"] != named["site_seed"] else ""
     cmd = (f"mars-mbl bench accuracy --experiment {experiment} --protocol {p['name']} {seed}"
            + (f"--conditions {','.join(conditions)} " if conditions else "")
-           + f"--queries {p['queries']} --matchers {','.join(config['matchers'])} --out {out}")
+           + f"--queries {p['queries']} --matchers {','.join(config['matchers'])} "
+           + "".join(f"--weights {shlex.quote(f'{m}={w}')} " for m, w in sorted((weights or {}).items()))
+           + f"--out {out}")
     return cmd + (f"  (plus library overrides of {', '.join(overrides)})" if overrides else "")
 
 
@@ -148,17 +153,44 @@ def _at_a_glance(rows, exp: Experiment, matchers) -> list[str]:
     return lines + [""]
 
 
-def _weights_lines(rows) -> list[str]:
-    """The checkpoints the learned matchers ran with, when a run chose them (`--weights`): the command
-    line alone would reproduce the shipped ones."""
-    from mbl.matchers import shipped_weights
+# the matchers that run with a checkpoint (`--weights`, else a shipped one)
+LEARNED = ("loftr", "geoloftr")
 
-    shipped = {str(Path(w).resolve()) for w in shipped_weights()}
-    chosen = sorted({(r["matcher"], r["weights"]) for r in rows if r.get("weights")
-                     and str(Path(r["weights"]).resolve()) not in shipped})
-    if not chosen:
+
+def _weights_of(rows) -> dict[str, list[tuple[str, bool]]]:
+    """Per learned matcher (variants apart), the checkpoints its rows ran with, each with whether a run
+    chose it (`--weights`): one other than the variant takes by default (the shipped one, the relit one
+    for relit maps)."""
+    from mbl.matchers.loftr import shipped_checkpoint
+
+    defaults, used = {}, {}
+    for r in rows:
+        base, relit = r["matcher"].partition("+")[0], RELIGHT_SUFFIX in r["matcher"]
+        if base not in LEARNED or not r.get("weights"):
+            continue
+        if (base, relit) not in defaults:
+            shipped = shipped_checkpoint(base, relit)
+            defaults[base, relit] = None if shipped is None else shipped.resolve()
+        chosen = Path(r["weights"]).resolve() != defaults[base, relit]
+        used.setdefault(r["matcher"], {})[r["weights"]] = chosen
+    return {m: sorted(ws.items()) for m, ws in used.items()}
+
+
+def weights_options(rows) -> dict[str, str]:
+    """The `--weights MATCHER=CKPT` that reproduce a folder's rows (one checkpoint serves a matcher's
+    variants; a folder never mixes two under one name: `open_results`)."""
+    return {m.partition("+")[0]: w for m, ws in _weights_of(rows).items() for w, chosen in ws if chosen}
+
+
+def _weights_lines(rows) -> list[str]:
+    """The checkpoint each learned matcher ran with: a row's name alone (Geo-LoFTR beside the paper's
+    number) does not say which weights made it."""
+    used = _weights_of(rows)
+    if not used:
         return []
-    return ["- Weights (`--weights`): " + "; ".join(f"{m}: {w}" for m, w in chosen) + "."]
+    named = [f"{m}: {w} (--weights)" if chosen else f"{m}: shipped {Path(w).name}"
+             for m, ws in used.items() for w, chosen in ws]
+    return ["- Checkpoints: " + "; ".join(named) + "."]
 
 
 def _summary(folder: Path, rows, exp: Experiment, configs, matchers, bins, plots, expected) -> str:
@@ -166,7 +198,7 @@ def _summary(folder: Path, rows, exp: Experiment, configs, matchers, bins, plots
     p = cfg["protocol"]
     site = cfg["renders"]["site"]
     r = cfg["renders"]["render"]
-    lines = [f"# {exp.name}: {exp.title}", "", f"Made by: `{command_of(cfg, folder.parent, exp.name, _named_conditions(exp))}`", "",
+    lines = [f"# {exp.name}: {exp.title}", "", f"Made by: `{command_of(cfg, folder.parent, exp.name, _named_conditions(exp), weights_options(rows))}`", "",
         f"- Site: synthetic benchmark site (seed {site['seed']}, never used for training), {site['size_m']:g} m "
         f"square, centred at {site['center_lat']} N {site['center_lon']} E; ortho baked at LMST "
         f"{site['bake_sun']['lmst']} ({site['bake_sun']['elevation_deg']:.1f} EL).",

@@ -9,6 +9,7 @@ from typing import List, Optional
 import typer
 
 from martian_cli.errors import UserError
+from martian_cli.fileio import check_writable
 
 from .common import console, out, parse_floats, parse_size, user_errors
 
@@ -81,6 +82,7 @@ def register(app: typer.Typer) -> None:
     ):
         """Run (or resume) one experiment: render what it needs, localize every query with every matcher."""
         _check_threads(threads)
+        check_writable(out_dir, "--out", folder=True)
         from mbl.bench.accuracy import run_accuracy
 
         res = run_accuracy(experiment, out_dir, matchers=_csv(matchers), weights=_pairs(weights), queries=queries,
@@ -149,6 +151,7 @@ def register(app: typer.Typer) -> None:
 
         if val_max < 1:
             raise UserError(f"--val-max {val_max}: need at least 1")
+        check_writable(out_dir, "--out", folder=True)
         run_val(_pairs(weights, "--weights", "NAME=CHECKPOINT", "relit=runs/geo/best.pt"),
                 _pairs(triplets, "--triplets", "NAME=FOLDER", "plain=triplets/"), out_dir, val_max=val_max,
                 threads=threads)
@@ -185,6 +188,7 @@ def register(app: typer.Typer) -> None:
             torch.set_num_threads(threads)
         if max_pairs is not None and max_pairs < 1:
             raise UserError(f"--max-pairs {max_pairs}: need at least 1")
+        check_writable(out_dir, "--out", folder=True)
         named: dict[str, tuple[str, str | None]] = {}
         for name in matcher:
             if name not in MATCHERS:

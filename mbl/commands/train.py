@@ -2,20 +2,55 @@
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 
 import typer
 
 from martian_cli.errors import UserError
+from martian_cli.fileio import check_writable
 
 from .common import console, out, user_errors
+
+
+def _refuse_changed_settings(ctx: typer.Context, out_dir: Path, last: Path) -> None:
+    """A resumed run keeps its saved settings: refuse a setting given on the command line with another
+    value (saying so, not dropping the option); the same values, or options left out, are fine."""
+    from geoloftr.recipe import RUNTIME_FIELDS, TrainConfig
+    from geoloftr.train import read_run
+
+    saved = read_run(last)["extra"]["train"]["config"]
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}  # what a run saved before a field
+    changed = []
+    for param in ctx.command.params:
+        name, value = param.name, ctx.params[param.name]
+        # by name: typer vendors its own click, whose ParameterSource is not click's
+        given = ctx.get_parameter_source(name).name not in ("DEFAULT", "DEFAULT_MAP")
+        if not given or name not in defaults or name in RUNTIME_FIELDS:
+            continue
+        was = saved.get(name, defaults[name])
+        if (str(value) if isinstance(value, Path) else value) != was:
+            changed.append((_shown(param, value), _shown(param, was)))
+    if changed:
+        raise UserError(f"{', '.join(now for now, _ in changed)}: the run in {out_dir} was set to "
+                        f"{', '.join(was for _, was in changed)} and resumes with its saved settings; drop "
+                        f"{'it' if len(changed) == 1 else 'them'}, or start a new --out with --init {last}")
+
+
+def _shown(param, value) -> str:
+    """An option as a command line gives it: --lr 0.0002, --no-augment, no --gate-lr (unset)."""
+    if param.is_flag:
+        opts = param.opts if value else param.secondary_opts
+        return opts[0] if opts else f"no {param.opts[0]}"
+    return f"no {param.opts[0]}" if value is None else f"{param.opts[0]} {value}"
 
 
 def register(app: typer.Typer) -> None:
     @app.command("train")
     @user_errors
     def train_cmd(
+        ctx: typer.Context,
         triplets: Path = typer.Option(..., "--triplets", help="Triplets folder made by `mars-mbl make-triplets`."),
         out_dir: Path = typer.Option(..., "--out", help="Run folder: last.pt, best.pt, metrics.csv (e.g. runs/NAME)."),
         model: str = typer.Option("geoloftr", "--model", help="geoloftr or loftr."),
@@ -39,7 +74,7 @@ def register(app: typer.Typer) -> None:
         augment: bool = typer.Option(True, "--augment/--no-augment", help="Photometric augmentation (brightness, contrast, gamma, noise)."),
         seed: int = typer.Option(0, "--seed", help="Seed of weights, data order and augmentation."),
         workers: int = typer.Option(0, "--workers", help="Data loader processes (0: load in the training process)."),
-        resume: bool = typer.Option(False, "--resume", help="Continue the run in --out at its last checkpoint, with its saved settings."),
+        resume: bool = typer.Option(False, "--resume", help="Continue the run in --out at its last checkpoint, with its saved settings (a setting given with another value is refused)."),
         stop_at: int = typer.Option(None, "--stop-at", help="Stop after this step, checkpointed (continue later with --resume)."),
     ):
         """Train on MARTIAN triplets; validation precision at 1/3 px every --val-every steps. Multi-process:
@@ -47,17 +82,13 @@ def register(app: typer.Typer) -> None:
         from geoloftr.recipe import TrainConfig
         from geoloftr.train import train
 
+        check_writable(out_dir, "--out", folder=True)
         last = out_dir / "last.pt"
         if resume and not last.exists():
             raise UserError(f"--resume: {out_dir} holds no run to resume (no last.pt); drop --resume to start a "
                             "new run there")
-        if resume and steps is not None:  # a resumed run keeps its saved settings: say so, not drop the option
-            from geoloftr.checkpoints import read_checkpoint
-
-            saved = (read_checkpoint(last).get("extra", {}).get("train") or {}).get("config", {}).get("steps")
-            if saved is not None and saved != steps:
-                raise UserError(f"--steps {steps}: the run in {out_dir} was set to {saved} steps and resumes with its "
-                                f"saved settings; drop --steps, or start a new --out with --init {last}")
+        if resume:
+            _refuse_changed_settings(ctx, out_dir, last)
         steps = 2000 if steps is None else steps
         cfg = TrainConfig(
             triplets=str(triplets), out=str(out_dir), model=model, config=config,
