@@ -255,6 +255,11 @@ def test_filter_learns_the_vio_bias_so_the_error_between_fixes_shrinks():
 # ---------------------------------------------------------------------------------- bad input
 
 
+def _text_file(path):
+    path.write_text("hello")
+    return path
+
+
 def _bad(site, tmp):
     g = read_grid(site.path("dtm"))
     cx, cy = g.center
@@ -275,6 +280,9 @@ def _bad(site, tmp):
         "map lmst malformed": (["--map-lmst", "99:00"], "--map-lmst LMST '99:00'"),
         "weights for sift": (["--matcher", "sift", "--weights", str(tmp / "plain.tif")], "--weights is for --matcher"),
         "weights missing": (["--matcher", "loftr", "--weights", str(tmp / "none.pt")], "no such file"),
+        # found by probing: refused at the first fix, after its render was written
+        "weights not a checkpoint": (["--matcher", "loftr", "--weights", str(_text_file(tmp / "text.pt"))],
+                                     "not a checkpoint torch can load safely"),
         "map without georeferencing": (["--map", str(tmp / "plain.tif")], "no georeferencing"),
         "map of another site": (["--map", str(_site_map(site, tmp, {"site": "synth-seed99-256m"}))],
                                 "rendered from site 'synth-seed99-256m'"),
@@ -326,6 +334,7 @@ def test_suns_in_the_martian_convention_reach_the_flight_as_compass(site, tmp_pa
 @pytest.mark.parametrize("case", ["plan outside", "altitude low", "altitude high", "fix interval 0",
                                   "fix interval < 0", "drift < 0", "query too small", "length inf", "length huge",
                                   "whole-map fixes < 0", "map lmst malformed", "weights for sift", "weights missing",
+                                  "weights not a checkpoint",
                                   "map without georeferencing",
                                   "map of another site"])
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(site, tmp_path, case):

@@ -37,7 +37,7 @@ from martian_cli.sun import Sun, parse_date, parse_lmst, sun_for
 from mbl.cache import content_stamp
 from mbl.gravity_pnp import imu_tilt_reading
 from mbl.localize import LocalizeConfig, localize, resolve_map_sun
-from mbl.matchers import MATCHERS, MOVED_SUN_MATCHER
+from mbl.matchers import MATCHERS, MOVED_SUN_MATCHER, make_matcher
 
 from .filter import FilterConfig, PositionFilter
 from .outputs import write_outputs
@@ -104,6 +104,8 @@ class FlyConfig:
                 raise UserError(f"--weights is for --matcher loftr or geoloftr, not {self.matcher}")
             try:
                 check_file(self.weights, "a checkpoint")
+                # loaded now, not at the first fix: a file that is no checkpoint of this matcher writes nothing
+                make_matcher(self.matcher, str(self.weights), relit=self.relight)
             except UserError as exc:
                 raise UserError(f"--weights {exc}") from None
         if self.seed < 0:
