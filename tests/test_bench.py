@@ -380,6 +380,28 @@ def test_sun_val_scores_every_matcher_on_the_same_windows_by_sun_change(sun_trip
     assert again["rows"] == res["rows"]
 
 
+def test_sun_val_rerun_keeps_a_sun_lit_matchers_rows(sun_triplets, tmp_path, monkeypatch):
+    """A Geo-LoFTR that shades the DTM by the query's sun names that sun in its identity once set: a rerun
+    must still find its earlier rows, not score every pair again."""
+    import mbl.bench.sunval as sunval
+    from geoloftr.checkpoints import save_checkpoint
+    from geoloftr.config import get_config
+    from geoloftr.model import build_model
+
+    weights = tmp_path / "sunlit.pt"
+    save_checkpoint(weights, build_model("geoloftr", get_config("aliked-sunlit")).eval(), "aliked-sunlit",
+                    {"map_input": "plain"})
+    matchers = {"geo": ("geoloftr", str(weights))}
+    first = sunval.run_sun_val(sun_triplets / "plain", tmp_path / "o", matchers, max_pairs=2, progress=False)
+
+    def scored_again(*args, **kwargs):
+        raise AssertionError("a pair was scored again")
+
+    monkeypatch.setattr(sunval, "score_pair", scored_again)
+    again = sunval.run_sun_val(sun_triplets / "plain", tmp_path / "o", matchers, max_pairs=2, progress=False)
+    assert again["rows"] == first["rows"] and len(first["rows"]) == 2
+
+
 def test_relief_signal_finds_the_query_in_its_own_map_window(sun_triplets):
     """`mbl.bench.relief_signal`: frozen features of the query find their cells in a map window rendered
     from the same ground far above chance; every input is scored in both map-sun bins."""

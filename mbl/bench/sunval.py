@@ -38,11 +38,7 @@ from .plots import _save, display_name, line_style
 def _dataset(folder: str | os.PathLike):
     from geoloftr.triplet_dataset import TripletDataset
 
-    ds = TripletDataset(folder, split="all")
-    if not all("query_sun" in e and "map_sun" in e for e in ds.entries):
-        raise UserError(f"{folder}: its triplets carry no suns (query_sun, map_sun); remake it with this "
-                        "version of `mars-mbl make-triplets`")
-    return ds
+    return TripletDataset(folder, split="all")  # refuses triplets without suns (made by an older version)
 
 
 def _same_triplets(plain, relit, folder) -> None:
@@ -118,9 +114,11 @@ def run_sun_val(triplets: str | os.PathLike, out: str | os.PathLike, matchers: d
     # take the shipped weights trained on relit windows, as `localize --relight` does
     built = {label + suffix: make_matcher(name, weights, relit=bool(suffix))
              for suffix, _ in sets for label, (name, weights) in matchers.items()}
+    # before any pair: a matcher that shades the DTM by the query's sun names the last one it was set to
+    identities = {k: m.identity() for k, m in built.items()}
     idx = spread(list(range(len(plain))), max_pairs) if max_pairs else list(range(len(plain)))
     out = Path(out)
-    done = _earlier_rows(out / "sun_val.json", triplets, relit, len(idx), built)
+    done = _earlier_rows(out / "sun_val.json", triplets, relit, len(idx), identities)
     rows = [r for rows_of in done.values() for r in rows_of]
     todo = {k: m for k, m in built.items() if k not in done}
     with progress_bar(progress) as bar:
@@ -139,7 +137,7 @@ def run_sun_val(triplets: str | os.PathLike, out: str | os.PathLike, matchers: d
     by_az = summarize(rows, lambda r: r["d_az_bin"])
     by_el = summarize(rows, lambda r: r["map_el"])
     result = {"triplets": str(triplets), "relit": None if relit is None else str(relit),
-              "matchers": {k: {"name": m.name, "identity": m.identity()} for k, m in built.items()},
+              "matchers": {k: {"name": m.name, "identity": identities[k]} for k, m in built.items()},
               "pairs": len(idx), "rows": rows,
               "by_d_az": {m: {str(b): v for b, v in bins.items()} for m, bins in by_az.items()},
               "by_map_el": {m: {str(b): v for b, v in bins.items()} for m, bins in by_el.items()}}
@@ -150,7 +148,7 @@ def run_sun_val(triplets: str | os.PathLike, out: str | os.PathLike, matchers: d
     return result
 
 
-def _earlier_rows(path: Path, triplets, relit, pairs: int, built: dict) -> dict[str, list[dict]]:
+def _earlier_rows(path: Path, triplets, relit, pairs: int, identities: dict) -> dict[str, list[dict]]:
     """Rows of an earlier run into the same folder, per matcher label, where they still hold."""
     if not path.exists():
         return {}
@@ -159,7 +157,7 @@ def _earlier_rows(path: Path, triplets, relit, pairs: int, built: dict) -> dict[
     old = read_json(path)
     if (old.get("triplets"), old.get("relit"), old.get("pairs")) != (str(triplets), None if relit is None else str(relit), pairs):
         return {}
-    keep = {k for k, m in built.items() if old.get("matchers", {}).get(k, {}).get("identity") == m.identity()}
+    keep = {k for k, i in identities.items() if old.get("matchers", {}).get(k, {}).get("identity") == i}
     out: dict[str, list[dict]] = {}
     for r in old.get("rows", []):
         if r["matcher"] in keep:
