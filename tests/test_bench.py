@@ -518,10 +518,14 @@ def test_a_summary_names_each_checkpoint_and_its_command_line_the_weights(result
 
 @pytest.mark.parametrize("command", [["val", "--weights", "a=b.pt", "--triplets", "p=t"],
                                      ["sun-val", "--triplets", "t", "--matcher", "sift"],
-                                     ["accuracy", "--experiment", "sun-el", "--matchers", "sift"]])
+                                     ["accuracy", "--experiment", "sun-el", "--matchers", "sift"],
+                                     ["speed"], ["render"], ["accept", "rows"]])
 def test_out_naming_a_file_is_refused_before_any_work(monkeypatch, tmp_path, command):
     """Found by probing: tracebacks, bench val's after all its scoring."""
+    import mbl.bench.accept
     import mbl.bench.accuracy
+    import mbl.bench.render_speed
+    import mbl.bench.speed
     import mbl.bench.sunval
     import mbl.bench.val
 
@@ -529,7 +533,8 @@ def test_out_naming_a_file_is_refused_before_any_work(monkeypatch, tmp_path, com
         raise AssertionError("the work started before the check")
 
     for mod, name in ((mbl.bench.val, "run_val"), (mbl.bench.sunval, "run_sun_val"),
-                      (mbl.bench.accuracy, "run_accuracy")):
+                      (mbl.bench.accuracy, "run_accuracy"), (mbl.bench.speed, "run_speed"),
+                      (mbl.bench.render_speed, "run_render_speed"), (mbl.bench.accept, "run_accept")):
         monkeypatch.setattr(mod, name, started)
     (tmp_path / "afile").write_text("x\n")
     res = runner.invoke(app, ["bench", *command, "--out", str(tmp_path / "afile")])

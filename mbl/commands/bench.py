@@ -123,6 +123,7 @@ def register(app: typer.Typer) -> None:
     ):
         """Time LoFTR and Geo-LoFTR per window and per query (naive vs cached map side), with peak memory."""
         _check_threads(threads)
+        check_writable(out_dir, "--out", folder=True)
         from mbl.bench.speed import SpeedConfig, run_speed
 
         cfg = SpeedConfig(configs=tuple(_csv(configs) or ()), size=parse_size(size, "--size", 8), repeats=repeats,
@@ -222,6 +223,7 @@ def register(app: typer.Typer) -> None:
         and load average."""
         from mbl.bench.render_speed import run_render_speed, summary_lines
 
+        check_writable(out_dir, "--out", folder=True)
         res = run_render_speed(out_dir, site=site, samples=samples, device=device, frames=frames, map_px=map_px,
                                size=parse_size(size, "--size"), altitude_m=parse_floats(altitude, 2, "--altitude"))
         for line in summary_lines(res):
@@ -244,6 +246,7 @@ def register(app: typer.Typer) -> None:
         for f in folders:
             if f.resolve() == out_dir.resolve():
                 raise UserError(f"--out {out_dir} is one of the rows folders; choose another folder")
+        check_writable(out_dir, "--out", folder=True)
         run_accept(folders, out_dir, install=install)
         out.print((out_dir / "accept.md").read_text(), highlight=False, markup=False)
         console.print(f"wrote {out_dir}/accept.json, accept.md and accept.png" +
