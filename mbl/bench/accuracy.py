@@ -150,10 +150,10 @@ DEFAULT_RELIT = ("sift", "disk-lg", "geoloftr")
 def default_matchers(weights: dict[str, str]) -> list[str]:
     """Every registered matcher that can run here (loftr/geoloftr only with weights, given or shipped),
     then the relit variants of DEFAULT_RELIT among them."""
-    from mbl.matchers import MATCHERS
+    from mbl.matchers import LEARNED, MATCHERS
     from mbl.matchers.loftr import shipped_checkpoint
 
-    plain = [m for m in MATCHERS if m not in ("loftr", "geoloftr") or m in weights or shipped_checkpoint(m)]
+    plain = [m for m in MATCHERS if m not in LEARNED or m in weights or shipped_checkpoint(m)]
     return plain + [m + RELIGHT_SUFFIX for m in DEFAULT_RELIT if m in plain]
 
 

@@ -153,14 +153,11 @@ def _at_a_glance(rows, exp: Experiment, matchers) -> list[str]:
     return lines + [""]
 
 
-# the matchers that run with a checkpoint (`--weights`, else a shipped one)
-LEARNED = ("loftr", "geoloftr")
-
-
 def _weights_of(rows) -> dict[str, list[tuple[str, bool]]]:
     """Per learned matcher (variants apart), the checkpoints its rows ran with, each with whether a run
     chose it (`--weights`): one other than the variant takes by default (the shipped one, the relit one
     for relit maps)."""
+    from mbl.matchers import LEARNED
     from mbl.matchers.loftr import shipped_checkpoint
 
     defaults, used = {}, {}

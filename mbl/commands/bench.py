@@ -179,7 +179,7 @@ def register(app: typer.Typer) -> None:
         """Match precision at 1 and 3 px of every matcher on the same held-out triplets, binned by the sun
         change between query and map (|dAZ| in 45 deg bins, map elevation): a cheap ranking under a moved sun."""
         from mbl.bench.sunval import run_sun_val
-        from mbl.matchers import MATCHERS
+        from mbl.matchers import LEARNED, MATCHERS
 
         if threads is not None:
             if threads < 1:
@@ -197,7 +197,7 @@ def register(app: typer.Typer) -> None:
             named[name] = (name, None)
         for label, spec in _pairs(checkpoint, "--checkpoint", "LABEL=KIND:CKPT", "geo=geoloftr:best.pt").items():
             kind, _, path = spec.partition(":")
-            if kind not in ("loftr", "geoloftr") or not path:
+            if kind not in LEARNED or not path:
                 raise UserError(f"--checkpoint {label}={spec}: expected LABEL=KIND:CKPT with KIND loftr or geoloftr")
             named[label] = (kind, path)
         run_sun_val(triplets, out_dir, named, relit=relit, max_pairs=max_pairs)

@@ -37,7 +37,7 @@ from martian_cli.sun import Sun, parse_date, parse_lmst, sun_for
 from mbl.cache import content_stamp
 from mbl.gravity_pnp import imu_tilt_reading
 from mbl.localize import LocalizeConfig, localize, resolve_map_sun
-from mbl.matchers import MATCHERS, MOVED_SUN_MATCHER, make_matcher
+from mbl.matchers import LEARNED, MATCHERS, MOVED_SUN_MATCHER, make_matcher
 
 from .filter import FilterConfig, PositionFilter
 from .outputs import write_outputs
@@ -100,7 +100,7 @@ class FlyConfig:
         if self.matcher not in MATCHERS:
             raise UserError(f"unknown matcher {self.matcher!r}; use one of: {', '.join(MATCHERS)}")
         if self.weights is not None:
-            if self.matcher not in ("loftr", "geoloftr"):
+            if self.matcher not in LEARNED:
                 raise UserError(f"--weights is for --matcher loftr or geoloftr, not {self.matcher}")
             try:
                 check_file(self.weights, "a checkpoint")

@@ -37,8 +37,10 @@ _BUILDERS = {
     "aliked-lg": _keypoint_lightglue,
 }
 MATCHERS = tuple(_BUILDERS)
+# The matchers that run a checkpoint: `--weights`, else the shipped one.
+LEARNED = ("geoloftr", "loftr")
 # The matchers whose shipped weights differ for relit map windows (make_matcher's `relit`).
-RELIT_TRAINED = ("geoloftr", "loftr")
+RELIT_TRAINED = LEARNED
 # The matchers that find a query at any heading; the others were trained on upright images and expect
 # the query turned within about 10 deg of north-up (`localize --yaw-prior`).
 ROTATION_INVARIANT = ("sift",)
@@ -81,5 +83,5 @@ def make_matcher(name: str, weights: str | None = None, device=None, relit: bool
     return _BUILDERS[name](name, weights, device, relit)
 
 
-__all__ = ["MATCHERS", "MOVED_SUN_MATCHER", "RELIT_TRAINED", "Matcher", "Matches", "default_matcher", "make_matcher",
+__all__ = ["LEARNED", "MATCHERS", "MOVED_SUN_MATCHER", "RELIT_TRAINED", "Matcher", "Matches", "default_matcher", "make_matcher",
            "shipped_weights"]
