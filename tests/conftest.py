@@ -1,11 +1,13 @@
 """Shared fixtures: a tiny synthetic site (made once per test session), a query of it, an isolated cache,
-`mars-mbl render` in-process and a guard that no render starts."""
+`mars-mbl render` in-process, a guard that no render starts, and the triplet tests' analytic renders
+folder and its triplets."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 from synthetic_query import make_scene
+from triplet_scene import BASE, run_cli, write_fake_renders
 from typer.testing import CliRunner
 
 from martian_cli.synth import synth_site
@@ -54,3 +56,18 @@ def no_blender(monkeypatch):
         raise AssertionError("the render started before the checks")
 
     monkeypatch.setattr(render_mod.SiteRenderer, "start", started)
+
+
+@pytest.fixture(scope="module")
+def renders(tmp_path_factory):
+    """A renders folder of the analytic scene (`triplet_scene`), per test module."""
+    return write_fake_renders(tmp_path_factory.mktemp("renders"))
+
+
+@pytest.fixture(scope="module")
+def made(renders, tmp_path_factory):
+    """make-triplets of `renders` with the triplet tests' options (`triplet_scene.BASE`)."""
+    out = tmp_path_factory.mktemp("trip") / "triplets"
+    res = run_cli("--renders", renders, "--out", out, *BASE)
+    assert res.exit_code == 0, res.output
+    return out

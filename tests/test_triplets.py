@@ -1,8 +1,7 @@
 """Triplet making: window sampling, the overlap criterion, the on-disk format, the dataset, the CLI.
 
-Most checks run on a renders folder written here from the analytic terrain of `test_warp` (exact
-ray-cast query depth and image, orthographic maps of the same surface), so the ground truth is known
-independently of the code under test.
+On the analytic scene of `triplet_scene`; the folder contract (resume, damage, other commands' folders) is
+in `test_triplets_folders`.
 """
 
 from __future__ import annotations
@@ -13,101 +12,27 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from scipy.ndimage import gaussian_filter
-from test_warp import ORIGIN, height, image_grid, raycast_depth
-from typer.testing import CliRunner
+from test_warp import height, image_grid
+from triplet_scene import (
+    BASE,
+    MAP_GRID,
+    MAPS,
+    QUERIES,
+    QUERY_SUN,
+    Z_TOP,
+    all_arrays,
+    copy_without,
+    run_cli,
+    write_fake_renders,
+)
 
 from geoloftr import triplets as tp
 from geoloftr import warp
 from geoloftr.supervision import coarse_matches
 from geoloftr.triplet_dataset import TripletDataset
 from geoloftr.triplet_geometry import overlap_fraction, sun_offset
-from martian_cli.errors import UserError
-from martian_cli.fileio import write_json
-from martian_cli.frames import Grid, MarsCRS, PinholeCamera, rotation_from_ypr
+from martian_cli.frames import Grid, MarsCRS
 from martian_cli.geotiff import write_geotiff
-from mbl.cli import app
-
-Z_TOP = 20.0
-MAP_GRID = Grid(ORIGIN[0] - 40.0, ORIGIN[1] + 40.0, 0.25, 640, 640)  # 160 m square around the ridge
-CAMERA = PinholeCamera(160, 120, 80.0, 80.0, 79.5, 59.5)
-SIZE = "160x120"
-ALT = "30,45"
-QUERIES = {  # id: (local x, local y, altitude, yaw, pitch)
-    "q000": (40.0, -40.0, 40.0, 0.0, 0.0),
-    "q001": (30.0, -50.0, 35.0, 40.0, 10.0),
-    "q002": (55.0, -35.0, 44.0, -70.0, 5.0),
-}
-MAPS = {"m_el40_az180": (40.0, 180.0), "m_el60_az90": (60.0, 90.0)}
-QUERY_SUN = (40.0, 180.0)
-
-_rng = np.random.default_rng(7)
-_WAVES = [(_rng.uniform(0.6, 4.0), _rng.uniform(0, np.pi), _rng.uniform(0, 2 * np.pi)) for _ in range(24)]
-
-
-def albedo(x, y):
-    """A smooth random texture on the ground (wavelengths 1.5-10 m), 0..1."""
-    lx, ly = np.asarray(x) - ORIGIN[0], np.asarray(y) - ORIGIN[1]
-    s = sum(np.sin(k * (np.cos(a) * lx + np.sin(a) * ly) + p) for k, a, p in _WAVES)
-    return 0.5 + 0.45 * np.tanh(s / 3.0)
-
-
-def write_fake_renders(folder):
-    """A renders folder as the renderer writes it, with exact analytic content."""
-    cols, rows = np.meshgrid(np.arange(MAP_GRID.width), np.arange(MAP_GRID.height))
-    gx, gy = MAP_GRID.pixel_to_world(cols, rows)
-    truth = (Z_TOP - height(gx, gy)).astype(np.float32)
-    product = gaussian_filter(truth, 8.0).astype(np.float32)  # a smoothed DTM, with a hole
-    product[500:520, 30:60] = np.nan
-    image = np.round(albedo(gx, gy) * 255).astype(np.uint8)
-    for name, (el, az) in MAPS.items():
-        write_geotiff(folder / "maps" / f"{name}.tif", image, MAP_GRID)
-        write_geotiff(folder / "maps" / f"{name}_depth.tif", product, MAP_GRID)
-        write_geotiff(folder / "maps" / f"{name}_truth_depth.tif", truth, MAP_GRID)
-        write_json(folder / "maps" / f"{name}.json", {"sun": {"elevation_deg": el, "azimuth_deg": az}, "z_top": Z_TOP,
-                                                       "grid": MAP_GRID.to_dict()})
-    uv = image_grid(CAMERA.width, CAMERA.height)
-    for qid, (x, y, alt, yaw, pitch) in QUERIES.items():
-        R = rotation_from_ypr(yaw, pitch, 0.0)
-        C = np.array([ORIGIN[0] + x, ORIGIN[1] + y, alt])
-        depth = raycast_depth(CAMERA, R, C, uv)
-        pts = CAMERA.backproject(R, C, uv, depth)
-        img = np.round(albedo(pts[:, 0], pts[:, 1]) * 255).astype(np.uint8).reshape(CAMERA.height, CAMERA.width)
-        (folder / "queries").mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(folder / "queries" / f"{qid}.png"), img)
-        np.savez_compressed(folder / "queries" / f"{qid}_depth.npz",
-                            depth=depth.reshape(CAMERA.height, CAMERA.width).astype(np.float32))
-        write_json(folder / "queries" / f"{qid}.json", {
-            "camera": CAMERA.to_dict(), "R_world_from_cam": R.tolist(), "center_world": C.tolist(),
-            "sun": {"elevation_deg": QUERY_SUN[0], "azimuth_deg": QUERY_SUN[1]}, "altitude_agl": alt - float(height(C[0], C[1]))})
-    write_json(folder / "manifest.json", {"meta": {}, "count": 0, "items": {}})
-    return folder
-
-
-def run_cli(*args):
-    return CliRunner().invoke(app, ["make-triplets", *map(str, args)])
-
-
-BASE = ("--size", SIZE, "--altitude-range", ALT, "--min-overlap", "0.3", "--windows-per-query", "3",
-        "--per-file", "4", "--val-fraction", "0.34")
-
-
-@pytest.fixture(scope="module")
-def renders(tmp_path_factory):
-    return write_fake_renders(tmp_path_factory.mktemp("renders"))
-
-
-@pytest.fixture(scope="module")
-def made(renders, tmp_path_factory):
-    out = tmp_path_factory.mktemp("trip") / "triplets"
-    res = run_cli("--renders", renders, "--out", out, *BASE)
-    assert res.exit_code == 0, res.output
-    return out
-
-
-def all_arrays(folder):
-    ds = TripletDataset(folder, split="all")
-    return ds, [ds.arrays(i) for i in range(len(ds))]
 
 
 def test_every_pair_gets_its_windows_with_an_index(made):
@@ -244,35 +169,6 @@ def test_deterministic_and_independent_of_sharding(renders, made, tmp_path):
             np.testing.assert_array_equal(x[n], y[n])
 
 
-def test_resume_skips_done_parts_and_refuses_other_settings(renders, tmp_path):
-    out = tmp_path / "t"
-    assert run_cli("--renders", renders, "--out", out, *BASE, "--shard", "0/2").exit_code == 0
-    first = {p.name: p.stat().st_mtime_ns for p in (out / "parts").iterdir()}
-    res = run_cli("--renders", renders, "--out", out, *BASE)
-    assert res.exit_code == 0 and "wrote 9 triplets" in res.output  # only the other half
-    assert all((out / "parts" / n).stat().st_mtime_ns == t for n, t in first.items())
-    assert len(TripletDataset(out, "all")) == 18
-    res = run_cli("--renders", renders, "--out", out, *BASE, "--seed", "5")
-    assert res.exit_code == 2 and "other settings (seed differ)" in res.output
-
-
-def test_a_run_that_makes_no_triplet_is_exit_2_and_leaves_the_folder_reusable(renders, tmp_path):
-    """Windows cut at a 300-400 m altitude's scale, nine tenths inside a 35-44 m query's footprint, fit
-    nowhere: exit 2 naming the options to check; the right options then run in the same folder."""
-    out = tmp_path / "t"
-    wrong = [{ALT: "300,400", "0.3": "0.9"}.get(a, a) for a in BASE]
-    res = run_cli("--renders", renders, "--out", out, *wrong)
-    assert res.exit_code == 2 and "holds no triplets" in res.output
-    assert "--altitude-range" in res.output and "--min-overlap" in res.output
-    res = run_cli("--renders", renders, "--out", out, *BASE)
-    assert res.exit_code == 0 and len(TripletDataset(out, "all")) == 18
-
-
-def test_a_renders_folder_given_as_triplets_is_one_line(renders):
-    with pytest.raises(UserError, match="make triplets from it first: mars-mbl make-triplets --renders"):
-        TripletDataset(renders, "all")
-
-
 def test_sun_offset_filter_and_wrap(renders, tmp_path):
     assert sun_offset((40.0, 10.0), (30.0, 350.0)) == (-10.0, -20.0)
     assert sun_offset((40.0, 350.0), (40.0, 10.0)) == (0.0, 20.0)
@@ -302,16 +198,6 @@ def test_inspect_draws_the_triplet(made, tmp_path):
     assert run_cli("--inspect", made, "--index", 99, "--out", tmp_path / "u.png").exit_code == 2
 
 
-def _without(renders, tmp_path, pattern):
-    import shutil
-
-    copy = tmp_path / "renders"
-    shutil.copytree(renders, copy)
-    for p in copy.glob(pattern):
-        p.unlink()
-    return copy
-
-
 @pytest.mark.parametrize("pattern,args,message", [
     ("maps/*", (), "no maps"),
     ("queries/*", (), "no queries"),
@@ -327,7 +213,7 @@ def _without(renders, tmp_path, pattern):
     ("", ("--sun-offsets", "50:60,0:10"), "no (query, map) pair"),
 ])
 def test_bad_input_exits_2_and_writes_nothing(renders, tmp_path, pattern, args, message):
-    src = _without(renders, tmp_path, pattern) if pattern else renders
+    src = copy_without(renders, tmp_path, pattern) if pattern else renders
     out = tmp_path / "out"
     res = run_cli("--renders", src, "--out", out, *BASE, *args)
     assert res.exit_code == 2, res.output
@@ -349,91 +235,6 @@ def test_several_sites_pair_only_within_a_site_and_spread_over_sun_changes(tmp_p
     # one map per query: 3 queries x 2 sites, 3 windows each
     assert len({(e["query"], e["map"]) for e in entries}) == 6
     assert run_cli("--renders", a, "--renders", a, "--out", tmp_path / "x", *BASE).exit_code == 2
-
-
-def test_an_interrupted_first_run_resumes(renders, tmp_path):
-    out = tmp_path / "t"
-    (out / "parts").mkdir(parents=True)
-    (out / "parts" / ".part-000000.npz.tmp").write_bytes(b"half")
-    res = run_cli("--renders", renders, "--out", out, *BASE)
-    assert res.exit_code == 0, res.output
-
-
-@pytest.mark.parametrize("env", [{"JOB_COMPLETION_INDEX": "7"},
-                                 {"SLURM_ARRAY_TASK_ID": "5", "SLURM_ARRAY_TASK_COUNT": "2"},
-                                 {"SLURM_ARRAY_TASK_ID": "five"}])
-def test_shard_auto_out_of_range_is_refused(tmp_path, monkeypatch, env):
-    for name in ("SLURM_ARRAY_TASK_ID", "SLURM_ARRAY_TASK_MIN", "SLURM_ARRAY_TASK_COUNT", "JOB_COMPLETION_INDEX",
-                 "JOB_COMPLETIONS", "MARS_MBL_SHARDS"):
-        monkeypatch.delenv(name, raising=False)
-    for name, value in env.items():
-        monkeypatch.setenv(name, value)
-    res = run_cli("--renders", tmp_path, "--out", tmp_path / "t", "--shard", "auto")
-    assert res.exit_code == 2 and "--shard auto" in res.output, res.output
-    assert len(res.output.strip().splitlines()) == 1 and not (tmp_path / "t").exists()
-
-
-def _damage_part(path, how):
-    """A part file as a full disk, a partial copy or a bad disk leaves it."""
-    import zipfile
-
-    data = path.read_bytes()
-    if how == "truncated":
-        path.write_bytes(data[: len(data) // 2])
-    elif how == "missing":
-        path.unlink()
-    elif how == "junk":
-        path.write_bytes(b"not a zip at all")
-    elif how == "lacks-arrays":  # a readable zip without one of the arrays the manifest lists
-        with zipfile.ZipFile(path) as zf:
-            members = {n: zf.read(n) for n in zf.namelist()}
-        with zipfile.ZipFile(path, "w") as zf:
-            for n, b in members.items():
-                if n != "t001/image1.npy":
-                    zf.writestr(n, b)
-    elif how == "bit-flipped":  # the zip directory reads; a member's compressed bytes do not
-        with zipfile.ZipFile(path) as zf:
-            info = zf.getinfo("t000/image1.npy")
-        start = info.header_offset + 30 + len(info.filename.encode()) + len(info.extra)
-        flipped = bytearray(data)
-        for k in range(start + 8, start + 8 + 64):
-            flipped[k] ^= 0x5A
-        path.write_bytes(bytes(flipped))
-
-
-@pytest.mark.parametrize("how", ["truncated", "missing", "junk", "lacks-arrays"])
-def test_resume_remakes_a_damaged_part_the_manifest_lists(renders, made, tmp_path, how):
-    import shutil
-
-    out = tmp_path / "t"
-    shutil.copytree(made, out)
-    _damage_part(out / "parts" / "part-000001.npz", how)
-    res = run_cli("--renders", renders, "--out", out, *BASE)
-    assert res.exit_code == 0, res.output
-    assert "part-000001.npz" in res.output and "made again" in res.output, res.output
-    assert "in 1 parts" in res.output  # that part only
-    (_, a), (_, b) = all_arrays(made), all_arrays(out)
-    assert len(a) == len(b) == 18
-    for x, y in zip(a, b, strict=True):
-        for n in tp.ARRAY_NAMES:
-            np.testing.assert_array_equal(x[n], y[n])
-
-
-@pytest.mark.parametrize("how", ["truncated", "bit-flipped", "lacks-arrays"])
-def test_reading_a_damaged_part_is_one_line_naming_it(made, tmp_path, how):
-    import shutil
-
-    out = tmp_path / "t"
-    shutil.copytree(made, out)
-    _damage_part(out / "parts" / "part-000000.npz", how)
-    ds = TripletDataset(out, "all")
-    slot = 1 if how == "lacks-arrays" else 0
-    with pytest.raises(UserError, match="part-000000.npz") as err:
-        ds[slot]
-    assert "make-triplets" in str(err.value) and "\n" not in str(err.value)
-    res = run_cli("--inspect", out, "--index", slot, "--out", tmp_path / "i.png")
-    assert res.exit_code == 2 and "part-000000.npz" in res.output, res.output
-    assert len(res.output.strip().splitlines()) == 1 and not (tmp_path / "i.png").exists()
 
 
 def test_dtm_option_gives_the_depth_input(renders, tmp_path):
@@ -470,170 +271,3 @@ def test_a_val_fraction_above_zero_always_holds_a_query_out():
     assert val_queries(few, 0.0) == set() and val_queries(["only"], 0.5) <= {"only"}
     many = [f"q{i:05d}" for i in range(2000)]
     assert 0.04 < len(val_queries(many, 0.05)) / len(many) < 0.06
-
-
-def _tree(folder):
-    """Every file under `folder` with its bytes: what a refused command must leave as it was."""
-    return {p: p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
-
-
-def test_an_out_another_command_made_is_refused_and_left_as_it_was(renders, tmp_path):
-    """Found by probing (issue 1): `--out` a render dataset (its own --renders) deleted its manifest.json and
-    manifest.d/ as an empty triplets run's, then wrote triplets into it; a flight, a site or a file was a
-    traceback or an unnamed refusal."""
-    import shutil
-
-    as_renders = tmp_path / "renders"
-    shutil.copytree(renders, as_renders)
-    dataset = tmp_path / "dataset"  # a render dataset's records, before any map is rendered
-    render_manifest = {"meta": {"site": "s", "site_folder": "s", "config": {}, "shards": 1}, "count": 0, "items": {}}
-    write_json(dataset / "manifest.json", render_manifest)
-    write_json(dataset / "manifest.d" / "0-of-1.json", {"meta": render_manifest["meta"], "items": {}})
-    flight, site, a_file = tmp_path / "flight", tmp_path / "site", tmp_path / "afile"
-    write_json(flight / "flight.json", {})
-    write_json(site / "site.json", {})
-    a_file.write_text("x")
-    cases = {as_renders: "is a render dataset (it has maps/)", dataset: "is a render dataset (its manifest.json",
-             flight: "is a flight folder (mars-mbl fly)", site: "is a site folder (site.json)", a_file: "is a file"}
-    for out, message in cases.items():
-        before = _tree(out) if out.is_dir() else out.read_bytes()
-        res = run_cli("--renders", renders if out != as_renders else as_renders, "--out", out, *BASE)
-        assert res.exit_code == 2, res.output
-        assert f"--out {out}" in res.output and message in res.output, res.output
-        assert len(res.output.strip().splitlines()) == 1
-        assert (_tree(out) if out.is_dir() else out.read_bytes()) == before
-
-
-def _render_manifest(folder, observations, drop=()):
-    """manifest.json as `render dataset` writes it for the fixture's renders: a config that plans
-    `observations` queries and two maps, and the items rendered (all but `drop`)."""
-    from martian_cli.dataset import DatasetConfig
-
-    config = DatasetConfig(observations=observations, map_sun_el_deg=(40.0, 60.0), map_sun_az_deg=(180.0,))
-    items = {f"maps/{m}": {"kind": "map", "files": [f"maps/{m}.tif", f"maps/{m}_depth.tif", f"maps/{m}.json"]}
-             for m in MAPS}
-    items |= {f"queries/{q}": {"kind": "observation", "files": [f"queries/{q}.png", f"queries/{q}.json"]}
-              for q in QUERIES}
-    items = {k: v for k, v in items.items() if k not in drop}
-    write_json(folder / "manifest.json", {"meta": {"site": "s", "site_folder": "s", "config": config.to_dict(),
-                                                   "shards": 2}, "count": len(items), "items": items})
-
-
-@pytest.mark.parametrize("observations,drop,gone,message", [
-    (4, (), None, "1 of the 6 maps and queries of this render dataset are missing (1 not rendered yet, 0 listed"),
-    (3, ("queries/q002",), None, "1 of the 5 maps and queries of this render dataset are missing (1 not rendered"),
-    (3, (), "maps/m_el60_az90.json", "are missing (0 not rendered yet, 1 listed but with files gone)"),
-])
-def test_a_partly_rendered_dataset_is_refused(renders, tmp_path, observations, drop, gone, message):
-    """Found by probing (issue 2): triplets of a render dataset whose shards were still running held a part
-    of its pairs, without a word."""
-    import shutil
-
-    src = tmp_path / "renders"
-    shutil.copytree(renders, src)
-    _render_manifest(src, observations, drop)
-    if gone:
-        (src / gone).unlink()
-    res = run_cli("--renders", src, "--out", tmp_path / "t", *BASE)
-    assert res.exit_code == 2 and message in res.output, res.output
-    assert "rerunning `mars-mbl render dataset` with the same options" in res.output
-    assert len(res.output.strip().splitlines()) == 1 and not (tmp_path / "t").exists()
-
-
-def test_a_rerun_on_other_renders_is_refused(renders, tmp_path):
-    """Found by probing (issue 2): a rerun after more queries were rendered wrote 0 triplets and kept the
-    folder at the pairs of the first run, without a word."""
-    import shutil
-
-    src = tmp_path / "renders"
-    shutil.copytree(renders, src)
-    _render_manifest(src, 3)
-    fewer = _without(renders, tmp_path / "fewer", "queries/q002*")
-    one_map = ("--sun-offsets", "10:30,45:180")  # the m_el60_az90 map only: quicker
-    out = tmp_path / "t"
-    assert run_cli("--renders", fewer, "--out", out, *BASE, *one_map).exit_code == 0
-    before = _tree(out)
-    res = run_cli("--renders", src, "--out", out, *BASE, *one_map)
-    assert res.exit_code == 2, res.output
-    assert "made from other renders (2 queries and 2 maps then, 3 and 2 now" in res.output
-    assert "give a new --out" in res.output and len(res.output.strip().splitlines()) == 1
-    assert _tree(out) == before
-    # a folder made before the renders were recorded cannot be checked: refused too
-    for manifest in (out / "manifest.json", *(out / "manifest.d").glob("*.json")):
-        doc = json.loads(manifest.read_text())
-        del doc["meta"]["made_from"]
-        manifest.write_text(json.dumps(doc))
-    res = run_cli("--renders", fewer, "--out", out, *BASE, *one_map)
-    assert res.exit_code == 2 and "before make-triplets recorded the renders" in res.output, res.output
-
-
-def _copy_made(made, tmp_path, edit):
-    """A copy of `made` whose manifest.json text is edit(text)."""
-    import shutil
-
-    out = tmp_path / "t"
-    shutil.copytree(made, out)
-    (out / "manifest.json").write_text(edit((out / "manifest.json").read_text()))
-    return out
-
-
-def train_cli(triplets, out):
-    return CliRunner().invoke(app, ["train", "--triplets", str(triplets), "--out", str(out), "--config", "tiny",
-                                    "--steps", "1", "--batch", "1"])
-
-
-def _unsun(how):
-    def edit(text):
-        doc = json.loads(text)
-        for item in doc["items"].values():
-            for t in item["triplets"]:
-                if how == "absent":
-                    del t["query_sun"]
-                else:
-                    t["map_sun"] = None
-        return json.dumps(doc)
-    return edit
-
-
-@pytest.mark.parametrize("how", ["absent", "null"])
-def test_triplets_without_suns_are_refused_up_front(made, tmp_path, how):
-    """Found by probing (issue 4): triplets made before they recorded the suns crashed train (after its
-    header and first files) and bench val at the first batch, whatever the config."""
-    old = _copy_made(made, tmp_path, _unsun(how))
-    for split in ("all", "train", "val"):
-        with pytest.raises(UserError, match="made before triplets recorded them; make them again with this version"):
-            TripletDataset(old, split)
-    res = train_cli(old, tmp_path / "run")
-    assert res.exit_code == 2 and "carry no suns" in res.output, res.output
-    assert len(res.output.strip().splitlines()) == 1 and not (tmp_path / "run").exists()
-
-
-def test_a_damaged_manifest_is_one_line_and_make_triplets_rebuilds_it(renders, made, tmp_path):
-    """Found by probing (issue 5): a manifest.json that is not valid JSON was a traceback in train, bench
-    val, make-triplets and --inspect; make-triplets now rebuilds it from manifest.d/ as render dataset does."""
-    out = _copy_made(made, tmp_path, lambda text: '{"meta": {')
-    with pytest.raises(UserError, match="manifest.json: not valid JSON .*rerun `mars-mbl make-triplets` with the same"):
-        TripletDataset(out, "all")
-    for res in (train_cli(out, tmp_path / "run"), run_cli("--inspect", out, "--out", tmp_path / "i.png")):
-        assert res.exit_code == 2 and "not valid JSON" in res.output, res.output
-        assert len(res.output.strip().splitlines()) == 1
-    assert not (tmp_path / "run").exists() and not (tmp_path / "i.png").exists()
-    res = run_cli("--renders", renders, "--out", out, *BASE)
-    assert res.exit_code == 0 and "wrote 0 triplets" in res.output, res.output
-    assert json.loads((out / "manifest.json").read_text())["items"] == json.loads(
-        (made / "manifest.json").read_text())["items"]
-    # nothing to rebuild it from: one line
-    import shutil
-
-    shutil.rmtree(out / "manifest.d")
-    (out / "manifest.json").write_text("{")
-    res = run_cli("--renders", renders, "--out", out, *BASE)
-    assert res.exit_code == 2 and "no manifest.d/ to rebuild it from" in res.output, res.output
-
-
-def test_inspect_to_a_path_under_a_file_is_refused_before_reading(made, tmp_path):
-    """Found by probing (issue 6): `--inspect T --out afile/x.png` was a traceback after drawing."""
-    (tmp_path / "afile").write_text("x")
-    res = run_cli("--inspect", made, "--out", tmp_path / "afile" / "x.png")
-    assert res.exit_code == 2 and "afile is a file, not a folder" in res.output, res.output
-    assert len(res.output.strip().splitlines()) == 1 and (tmp_path / "afile").read_text() == "x"
