@@ -5,7 +5,8 @@
 #   continued with the ALIKED blocks trained, oracle: the tuned Geo-LoFTR with true-surface depth, ungated: it
 #   continued with depth-only windows past the gates, relief: a Geo-LoFTR from the tuned LoFTR whose depth
 #   branch is pretrained (docs/models.md), sunlit: the same with the DTM shaded by the query's sun, beside its
-#   LoFTR twin continued the same way; sunlit-plain: that pair on the map windows as they are, from the plain LoFTR
+#   LoFTR twin continued the same way; sunlit-plain: that pair on the map windows as they are, from the plain LoFTR;
+#   sunlit-plain-more: that pair continued on the four training sites (sessions 1-14 trained on sites 1-2 only)
 # Override from the environment: OUT (work folder), JOBS (parallel shards, default 2), STEPS (stage 3).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -136,6 +137,18 @@ if [ "$STAGE" = sunlit ] || [ "$STAGE" = sunlit-plain ]; then  # Geo-LoFTR from 
     --ungated-dropout --val-every 50 --ckpt-every 25 &
   OUT_T=$T train loftr aliked-tuned "$R/$twin" --init "$init" --steps "$STEPS" \
     --lr 1e-4 --backbone-lr-scale 0.3 --warmup 10 --val-every 50 --ckpt-every 25 &
+  wait
+fi
+if [ "$STAGE" = sunlit-plain-more ]; then  # session 15: the sunlit-plain pair continued, the same recipe and seed, on
+  # the plain triplets of all four training sites (sites 3-4 new: boulders and sand, dunes), a new cosine at half the
+  # rate (its held-out right matches were still rising at step 300); the twin the same way
+  for pair in "geoloftr aliked-sunlit geoloftr-sunlit-plain geoloftr-sunlit-plain-more --geo-lr-scale 10 --gate-lr 0.01 \
+--map-image-dropout 0.5 --ungated-dropout" "loftr aliked-tuned loftr-sunlit-plain-twin loftr-sunlit-plain-more-twin"; do
+    read -r model conf from run opts <<< "$pair"
+    # shellcheck disable=SC2086  # opts: several options
+    train "$model" "$conf" "$R/$run" --init "$R/$from/last.pt" --steps "$STEPS" --lr 5e-5 --backbone-lr-scale 0.3 \
+      --warmup 5 --val-every 50 --ckpt-every 25 $opts &
+  done
   wait
 fi
 if want ship; then  # model only: the plain pair (the stage-2 pair at its step 300, stage 3 did not beat it: docs/models.md), and

@@ -118,3 +118,44 @@ def test_accuracy_tables_show_the_share_of_ok_poses_that_are_wrong():
     k = condition_metrics(rows)
     assert k["at1"] == pytest.approx(0.4) and k["wrong_ok"] == pytest.approx(0.5) and k["failed"] == pytest.approx(0.2)
     assert np.isnan(condition_metrics([{"status": "failed", "error_m": None}])["wrong_ok"])
+
+
+def test_the_wrong_rate_bound_needs_some_300_ok_poses_to_show_one_percent():
+    from mbl.bench.accept import wrong_rate_bound
+
+    assert wrong_rate_bound(0, 300) < 0.01 < wrong_rate_bound(0, 250)  # none wrong: about 3/n
+    assert wrong_rate_bound(3, 300) > 0.01  # 1% seen is not 1% shown
+    assert wrong_rate_bound(2, 2) == 1.0
+
+
+def test_check_judges_new_rows_by_the_installed_calibration_and_names_rows_it_was_fitted_on(tmp_path, monkeypatch):
+    """--check fits nothing: rows are re-judged by the installed calibration, a wrong pose it accepts counts,
+    and a folder the calibration lists among its sources is reported as in sample."""
+    rows = _rows()
+    cal = calibrate(rows)["calibration"]
+    folder = _folder(tmp_path, rows)
+    cal["sources"] = [str(folder)]
+    monkeypatch.setattr("mbl.acceptance.calibration", lambda *a: cal)
+    fresh = _rows(400, seed=1)
+    fooled = {**fresh[0], "query": 1000, "num_inliers": 500, "ev_inlier_ratio": 0.6, "ev_hull_share": 0.6,
+              "ev_runner_up_inliers": 0, "position_sigma_m": 0.05, "pose_error_m": 40.0}  # a confident wrong pose
+    (tmp_path / "new").mkdir()
+    new = _folder(tmp_path / "new", fresh + [fooled])
+    res = CliRunner().invoke(app, ["bench", "accept", str(new), str(folder), "--check", "--out", str(tmp_path / "chk")])
+    assert res.exit_code == 0, res.output
+    got = json.loads((tmp_path / "chk" / "accept-check.json").read_text())
+    assert got["in_sample"] == [str(folder)]
+    pooled = got["matchers"]["all"]
+    assert pooled["rows"] == 801 and pooled["wrong"] >= 1 and pooled["bound"] > pooled["wrong_ok"] > 0
+    assert sum(m["ok"] for k, m in got["matchers"].items() if k != "all") == pooled["ok"]
+    assert "In sample" in (tmp_path / "chk" / "accept-check.md").read_text()
+    assert not (tmp_path / "acc").exists()
+
+
+def test_check_refuses_options_that_do_nothing(tmp_path):
+    folder = _folder(tmp_path, _rows(5))
+    for extra, says in ((["--check", "--install"], "fits no calibration"), (["--level", "strict"], "--check only"),
+                        (["--check", "--level", "lax"], "choose one of")):
+        res = CliRunner().invoke(app, ["bench", "accept", str(folder), "--out", str(tmp_path / "c"), *extra])
+        assert res.exit_code == 2 and says in res.output and "Traceback" not in res.output, res.output
+        assert not (tmp_path / "c").exists()

@@ -9,8 +9,14 @@ truth (`pose_error_m`). From those rows, pooled over matchers and conditions:
   without rows): with a handful of poses a matcher's own threshold says little, the pool more. A
   matcher is named as `localize` will name it (`mbl.acceptance.calibrated_name`): the bench's
   NAME+sfs+relight[+tilt] rows count as NAME+relight[+tilt], since a refined DTM is just a DTM to localize.
-It writes accept.json (the calibration, in the format of mbl/acceptance.json), accept.md (the operating
-points) and accept.png (share of right poses kept vs share of wrong poses accepted, one line per matcher).
+It writes accept.json (the calibration, in the format of mbl/acceptance.json, with the folders it was fitted
+on), accept.md (the operating points) and accept.png (share of right poses kept vs share of wrong poses
+accepted, one line per matcher).
+
+`check_accept` fits nothing: it judges rows with the installed calibration and gives, per matcher, the share
+of the poses marked ok that are wrong and its one-sided 95% upper bound (Clopper-Pearson), which is what
+shows the 1% target on poses the calibration never saw. None wrong of n ok bounds the rate at about 3/n, so
+showing 1% takes some 300 ok poses of a matcher.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+import mbl.acceptance as acceptance
 from martian_cli.errors import UserError
 from martian_cli.fileio import atomic_path, write_json
 from mbl.acceptance import (
@@ -34,11 +41,12 @@ from mbl.acceptance import (
 )
 
 from .plots import display_name
-from .rows import evidence_of, read_rows
+from .rows import evidence_of, judged, read_rows
 
 TARGETS = {"strict": 0.001, "default": 0.01, "permissive": 0.05}  # share of ok poses that may be wrong
 MIN_CONFIDENCE = {"strict": 0.9, "default": 0.5, "permissive": 0.2}  # never below, whatever the rows say
 L2 = 1.0  # ridge on the logistic weights: the rows are a few hundred
+BOUND_CONFIDENCE = 0.95  # of the upper bound on the share of ok poses that are wrong
 
 
 def calibration_rows(folders: list[Path]) -> list[dict]:
@@ -188,6 +196,7 @@ def run_accept(folders: list[str | os.PathLike], out: str | os.PathLike, install
     calibration localize uses (mbl/acceptance.json)."""
     sources = [Path(f) for f in folders]
     res = calibrate(calibration_rows(sources))
+    res["calibration"]["sources"] = [str(p) for p in sources]  # what a check must not count as out of sample
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "accept.json", res["calibration"])
@@ -197,3 +206,62 @@ def run_accept(folders: list[str | os.PathLike], out: str | os.PathLike, install
     if install:
         write_json(CALIBRATION_FILE, res["calibration"])
     return res
+
+
+def wrong_rate_bound(wrong: int, ok: int, level: float = BOUND_CONFIDENCE) -> float:
+    """One-sided Clopper-Pearson upper bound on the rate of wrong poses among ok ones, `wrong` of `ok` seen."""
+    from scipy.stats import beta
+
+    return 1.0 if wrong >= ok else float(beta.ppf(level, wrong + 1, ok - wrong))
+
+
+def check_rows(rows: list[dict], level: str = "default") -> dict:
+    """Per matcher (as localize names it) and pooled: the rows, the poses marked ok at `level` by the installed
+    calibration, those more than WRONG_M off, their share and its upper bound."""
+    by: dict[str, list[dict]] = {}
+    for r in rows:
+        by.setdefault(calibrated_name(r["matcher"]), []).append(judged(r, level))
+    by = dict(sorted(by.items()))
+    by["all"] = [r for rs in by.values() for r in rs]
+    table = {}
+    for m, rs in by.items():
+        ok = [r for r in rs if r["status"] == "ok"]
+        wrong = sum(r["error_m"] > WRONG_M for r in ok)
+        table[m] = {"rows": len(rs), "ok": len(ok), "wrong": int(wrong), "wrong_ok": _share(wrong, len(ok)),
+                    "bound": None if not ok else round(wrong_rate_bound(wrong, len(ok)), 4)}
+    return table
+
+
+def check_report(table: dict, level: str, sources: list[Path], in_sample: list[Path]) -> str:
+    target = TARGETS[level]
+    lines = ["# Pose acceptance, checked", "",
+             f"Rows of {', '.join(map(str, sources))}, judged by the installed calibration at level `{level}` "
+             f"(target: at most {target:.1%} of the ok poses more than {WRONG_M:g} m off). The bound is the one-sided "
+             f"{BOUND_CONFIDENCE:.0%} upper bound on that share; the target is shown where the bound is below it.", ""]
+    if in_sample:
+        lines += [f"In sample (the calibration was fitted on them, so they do not test it): {', '.join(map(str, in_sample))}.", ""]
+    lines += ["| matcher | rows | ok | wrong among ok | share | upper bound | target shown |",
+              "| --- | --- | --- | --- | --- | --- | --- |"]
+    for m, t in table.items():
+        shown = "-" if t["bound"] is None else ("yes" if t["bound"] <= target else "no")
+        lines.append(f"| {'all' if m == 'all' else display_name(m)} | {t['rows']} | {t['ok']} | {t['wrong']} | "
+                     f"{_pct(t['wrong_ok'])} | {_pct(t['bound'])} | {shown} |")
+    return "\n".join(lines + [""])
+
+
+def check_accept(folders: list[str | os.PathLike], out: str | os.PathLike, level: str = "default") -> dict:
+    """Judge the rows of `folders` by the installed calibration at `level` (one of ACCEPT_LEVELS); write
+    accept-check.json/.md to `out`."""
+    sources = [Path(f) for f in folders]
+    fitted_on = {Path(s).resolve() for s in acceptance.calibration().get("sources", [])}
+    in_sample = [f for f in sources if f.resolve() in fitted_on]
+    table = check_rows(calibration_rows(sources), level)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "accept-check.json", {"level": level, "target": TARGETS[level], "bound_confidence": BOUND_CONFIDENCE,
+                                           "sources": [str(p) for p in sources], "in_sample": [str(p) for p in in_sample],
+                                           "matchers": table})
+    text = check_report(table, level, sources, in_sample)
+    with atomic_path(out / "accept-check.md") as tmp:
+        Path(tmp).write_text(text)
+    return {"table": table, "in_sample": in_sample, "report": text}

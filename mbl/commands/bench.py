@@ -238,15 +238,34 @@ def register(app: typer.Typer) -> None:
         out_dir: Path = typer.Option(Path("results/accept"), "--out", help="Folder for accept.json/.md/.png."),
         install: bool = typer.Option(False, "--install", help="Also replace the calibration localize uses "
                                      "(mbl/acceptance.json) with this one."),
+        check: bool = typer.Option(False, "--check", help="Fit nothing: judge the rows by the installed calibration "
+                                   "and write accept-check.json/.md: per matcher the share of ok poses more than "
+                                   "5 m off and its 95% upper bound (out of sample where the calibration was not "
+                                   "fitted on these folders)."),
+        level: str = typer.Option("default", "--level", help="With --check: the acceptance level to judge at "
+                                  "(strict, default, permissive: at most 0.1% / 1% / 5% of ok poses wrong)."),
     ):
         """Calibrate pose acceptance: a confidence model of the evidence, and per matcher the threshold at
-        which at most 0.1% / 1% / 5% (strict / default / permissive) of the poses marked ok are > 5 m off."""
-        from mbl.bench.accept import run_accept
+        which at most 0.1% / 1% / 5% (strict / default / permissive) of the poses marked ok are > 5 m off.
+        With --check, test the installed calibration on new rows instead."""
+        from mbl.acceptance import ACCEPT_LEVELS
+        from mbl.bench.accept import check_accept, run_accept
 
         for f in folders:
             if f.resolve() == out_dir.resolve():
                 raise UserError(f"--out {out_dir} is one of the rows folders; choose another folder")
+        if check and install:
+            raise UserError("--check fits no calibration to --install; drop one of them")
+        if level not in ACCEPT_LEVELS:
+            raise UserError(f"--level {level!r}: choose one of {', '.join(ACCEPT_LEVELS)}")
+        if not check and level != "default":
+            raise UserError("--level applies to --check only (a calibration fits every level); add --check or drop --level")
         check_writable(out_dir, "--out", folder=True)
+        if check:
+            res = check_accept(folders, out_dir, level)
+            out.print(res["report"], highlight=False, markup=False)
+            console.print(f"wrote {out_dir}/accept-check.json and accept-check.md", highlight=False)
+            return
         run_accept(folders, out_dir, install=install)
         out.print((out_dir / "accept.md").read_text(), highlight=False, markup=False)
         console.print(f"wrote {out_dir}/accept.json, accept.md and accept.png" +
