@@ -1,6 +1,6 @@
 """`mbl.bench` and `mars-mbl bench`: a tiny real experiment (Blender renders, SIFT, RANSAC-PnP), its
-tables and plots, resuming, sharding and merging, a relit variant, the speed and render-speed
-benchmarks, and bad input."""
+tables and plots, resuming, sharding and merging, a relit variant, the render-speed benchmark, and bad
+input across the bench commands (speed: test_bench_speed; sun-val and depth use: test_bench_sunval)."""
 
 from __future__ import annotations
 
@@ -20,7 +20,6 @@ from mbl.bench.accuracy import _build_variants, imu_tilt, open_results, run_accu
 from mbl.bench.experiments import get_experiment, lmst_sun
 from mbl.bench.merge import merge_results
 from mbl.bench.rows import RowWriter, read_rows
-from mbl.bench.speed import SpeedConfig, run_speed
 from mbl.cli import app
 
 runner = CliRunner()
@@ -247,49 +246,6 @@ def test_merge_of_a_folder_that_is_not_results(tmp_path):
     assert r.exit_code == 2 and "not a `mars-mbl bench accuracy` results folder" in r.output
 
 
-# ----------------------------------------------------------------------------------------------- speed
-
-def test_speed_measures_both_models_beside_the_paper(tmp_path):
-    import torch
-
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        rep = run_speed(tmp_path, SpeedConfig(configs=("tiny",), size=(64, 48), repeats=2, warmup=1,
-                                              search_size_m=100.0), show_progress=False)
-    finally:
-        torch.set_num_threads(threads)
-    assert [m["kind"] for m in rep["models"]] == ["loftr", "geoloftr"]
-    assert rep["grid_windows"] == 2  # 400 px of map at 0.25 m/px: the 1024 px windows shrink to fit
-    for m in rep["models"]:
-        for part in m["per_window"].values():
-            assert part["median_s"] > 0 and part["runs"] == 2 and part["peak_memory_bytes"] > 0
-        assert set(m["per_query_grid"]) == {"naive", "cold", "cached"}
-    assert rep["ratios"]["paper forward, Geo-LoFTR / LoFTR"] == pytest.approx(887 / 543)
-    assert "forward (tiny), Geo-LoFTR / LoFTR" in rep["ratios"]
-    md = (tmp_path / "speed.md").read_text()
-    assert "543 +- 3" in md and "887 +- 27" in md and "Jetson AGX Xavier" in md and rep["hardware"] in md
-    assert json.loads((tmp_path / "speed.json").read_text())["grid_windows"] == 2
-
-
-def test_speed_times_a_depth_branch_lit_by_the_query_sun():
-    """bench speed gives the models a query sun, so a Geo-LoFTR `aliked-sunlit` is timed, not refused."""
-    import torch
-
-    from mbl.bench.speed import measure_model
-
-    m = measure_model("geoloftr", "aliked-sunlit", SpeedConfig(size=(64, 48), repeats=1, warmup=0,
-                                                               search_size_m=100.0), torch.device("cpu"), n_windows=1)
-    assert m["per_window"]["map_side"]["median_s"] > 0
-
-
-def test_bad_speed_input(tmp_path):
-    r = runner.invoke(app, ["bench", "speed", "--configs", "huge", "--out", str(tmp_path)])
-    assert r.exit_code == 2 and "unknown model config" in r.output
-    r = runner.invoke(app, ["bench", "speed", "--size", "100x50", "--out", str(tmp_path)])
-    assert r.exit_code == 2 and "multiples of 8" in r.output
-
-
 # ---------------------------------------------------------------------------------------- render speed
 
 def _keys(d, prefix=""):
@@ -347,92 +303,6 @@ def test_default_matchers_carry_the_relit_baselines():
     assert [n for n in names if n.endswith("+relight")] == ["sift+relight", "disk-lg+relight", "geoloftr+relight"]
 
 
-# ----------------------------------------------------------------------------------- sun-val
-
-@pytest.fixture(scope="module")
-def sun_triplets(tmp_path_factory):
-    from test_triplets import BASE, run_cli, write_fake_renders
-
-    root = tmp_path_factory.mktemp("sunval")
-    renders = write_fake_renders(root / "renders")
-    for name, extra in (("plain", ()), ("relit", ("--relight",))):
-        res = run_cli("--renders", renders, "--out", root / name, *BASE, *extra)
-        assert res.exit_code == 0, res.output
-    return root
-
-
-def test_sun_val_scores_every_matcher_on_the_same_windows_by_sun_change(sun_triplets, tmp_path):
-    from mbl.bench.sunval import run_sun_val
-
-    res = run_sun_val(sun_triplets / "plain", tmp_path, {"sift": ("sift", None)}, relit=sun_triplets / "relit",
-                      progress=False)
-    assert set(res["by_d_az"]) == {"sift", "sift+relight"}
-    assert set(res["by_d_az"]["sift"]) == {"0", "90"}  # maps at the query's azimuth and 90 deg off it
-    same = res["by_d_az"]["sift"]["0"]
-    assert same["p3"] > 0.9 and same["right3"] > 10  # the same sun and exact renders: SIFT is right
-    assert len({r["triplet"] for r in res["rows"]}) == res["pairs"]
-    for f in ("sun_val.json", "sun_val.md", "sun_val.png"):
-        assert (tmp_path / f).stat().st_size > 0
-    assert "P@3px by azimuth change" in (tmp_path / "sun_val.md").read_text()
-    # a rerun into the same folder keeps what it scored with the same weights on the same triplets
-    again = run_sun_val(sun_triplets / "plain", tmp_path, {"sift": ("sift", None)}, relit=sun_triplets / "relit",
-                        progress=False)
-    assert again["rows"] == res["rows"]
-
-
-def test_sun_val_rerun_keeps_a_sun_lit_matchers_rows(sun_triplets, tmp_path, monkeypatch):
-    """A Geo-LoFTR that shades the DTM by the query's sun names that sun in its identity once set: a rerun
-    must still find its earlier rows, not score every pair again."""
-    import mbl.bench.sunval as sunval
-    from geoloftr.checkpoints import save_checkpoint
-    from geoloftr.config import get_config
-    from geoloftr.model import build_model
-
-    weights = tmp_path / "sunlit.pt"
-    save_checkpoint(weights, build_model("geoloftr", get_config("aliked-sunlit")).eval(), "aliked-sunlit",
-                    {"map_input": "plain"})
-    matchers = {"geo": ("geoloftr", str(weights))}
-    first = sunval.run_sun_val(sun_triplets / "plain", tmp_path / "o", matchers, max_pairs=2, progress=False)
-
-    def scored_again(*args, **kwargs):
-        raise AssertionError("a pair was scored again")
-
-    monkeypatch.setattr(sunval, "score_pair", scored_again)
-    again = sunval.run_sun_val(sun_triplets / "plain", tmp_path / "o", matchers, max_pairs=2, progress=False)
-    assert again["rows"] == first["rows"] and len(first["rows"]) == 2
-
-
-def test_relief_signal_finds_the_query_in_its_own_map_window(sun_triplets):
-    """`mbl.bench.relief_signal`: frozen features of the query find their cells in a map window rendered
-    from the same ground far above chance; every input is scored in both map-sun bins."""
-    from mbl.bench.relief_signal import relief_signal
-
-    r = relief_signal(sun_triplets / "plain", split="all", max_pairs=8)
-    assert set(r["hit_rate"]) == {"map window", "DTM lit by the query's sun", "DTM lit from the opposite azimuth",
-                                  "DTM lit by three fixed lights"}
-    assert r["hit_rate"]["map window"]["all"] > 3 * r["chance"]
-    assert all(0.0 <= v <= 1.0 for bins in r["hit_rate"].values() for v in bins.values())
-
-
-def test_sun_val_refuses_triplets_without_suns_and_unmatched_relit_folders(sun_triplets, tmp_path):
-    import shutil
-
-    from mbl.bench.sunval import run_sun_val
-
-    old = tmp_path / "old"
-    shutil.copytree(sun_triplets / "plain", old)
-    m = json.loads((old / "manifest.json").read_text())
-    for item in m["items"].values():
-        for t in item["triplets"]:
-            t.pop("query_sun"), t.pop("map_sun")
-    (old / "manifest.json").write_text(json.dumps(m))
-    with pytest.raises(UserError, match="carry no suns"):
-        run_sun_val(old, tmp_path / "o", {"sift": ("sift", None)}, progress=False)
-    with pytest.raises(UserError, match="was not made with"):
-        run_sun_val(sun_triplets / "plain", tmp_path / "o", {"sift": ("sift", None)}, relit=sun_triplets / "plain",
-                    progress=False)
-
-
 @pytest.mark.parametrize("command", [["speed"], ["val", "--weights", "a=b.pt", "--triplets", "p=t"],
                                      ["accuracy", "--experiment", "sun-el"]])
 @pytest.mark.parametrize("threads", ["0", "-1"])
@@ -450,38 +320,6 @@ def test_threads_below_one_is_refused_before_any_work(monkeypatch, tmp_path, com
     res = runner.invoke(app, ["bench", *command, "--threads", threads, "--out", str(tmp_path / "o")])
     assert res.exit_code == 2, res.output
     assert f"--threads {threads}: need at least 1" in res.output and len(res.output.strip().splitlines()) == 1
-
-
-def test_depth_use_measures_what_the_mergers_take_from_the_depth(tmp_path):
-    """`mbl.bench.depth_use`: a closed gate adds nothing and no depth gets through; an open one does; a
-    LoFTR checkpoint (no depth input) is refused before any triplet is read."""
-    import torch
-
-    from geoloftr.checkpoints import save_checkpoint
-    from geoloftr.config import get_config
-    from geoloftr.model import build_model
-    from mbl.bench.depth_use import depth_use, merger_shares, ungated
-
-    torch.manual_seed(0)
-    model = build_model("geoloftr", get_config("tiny", merger_residual=True)).eval()
-    samples = [{"image1": torch.rand(1, 64, 64), "depth1": torch.rand(1, 64, 64)} for _ in range(3)]
-    closed = merger_shares(model, samples)
-    assert all(v["merger_share"] == 0 and v["other_depth_change"] == 0 for v in closed.values())
-    with torch.no_grad():
-        model.geo_merger_coarse.gate.fill_(1.0)
-        model.geo_merger_fine.gate.fill_(1.0)
-    opened = merger_shares(model, samples)
-    assert all(v["merger_share"] > 0.01 and v["other_depth_change"] > 1e-3 for v in opened.values())
-    # "depth alone" passes the merged features ungated, and gives the gates back afterwards
-    gate = model.geo_merger_coarse.gate
-    x, d = samples[0]["image1"][None], samples[0]["depth1"][None]
-    with torch.no_grad(), ungated(model):
-        alone = model.encode_map(x, d)["coarse"]
-        assert not torch.allclose(alone, model.encode_map(x, d.roll(5, -1))["coarse"])
-    assert model.geo_merger_coarse.gate is gate
-    save_checkpoint(tmp_path / "loftr.pt", build_model("loftr", get_config("tiny")), "tiny")
-    with pytest.raises(UserError, match="no depth input"):
-        depth_use(tmp_path / "loftr.pt", tmp_path / "no-triplets")
 
 
 def test_a_summary_names_each_checkpoint_and_its_command_line_the_weights(results, tmp_path):
