@@ -1,15 +1,17 @@
 """Shared fixtures: a tiny synthetic site (made once per test session), a query of it, an isolated cache,
-`mars-mbl render` in-process, a guard that no render starts, and the triplet tests' analytic renders
-folder and its triplets."""
+`mars-mbl render` in-process, a guard that no render starts, the triplet tests' analytic renders
+folder and its triplets, and the training tests' triplets of a flat textured plane (`train_triplets`)."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 from synthetic_query import make_scene
+from train_scene import SIZE, VAL_FRACTION, write_renders
 from triplet_scene import BASE, run_cli, write_fake_renders
 from typer.testing import CliRunner
 
+from geoloftr.triplets import make_triplets
 from martian_cli.synth import synth_site
 from mbl.cli import app
 
@@ -71,3 +73,14 @@ def made(renders, tmp_path_factory):
     res = run_cli("--renders", renders, "--out", out, *BASE)
     assert res.exit_code == 0, res.output
     return out
+
+
+@pytest.fixture(scope="session")
+def train_triplets(tmp_path_factory):
+    """Triplets of the training tests' plane (`train_scene`), made once per session: read them, never write
+    into them. Their renders folder lies beside them, `train_triplets.parent / "renders"`."""
+    root = tmp_path_factory.mktemp("train")
+    write_renders(root / "renders")
+    make_triplets(root / "renders", root / "triplets", size=(SIZE, SIZE), windows_per_query=2, min_overlap=0.5,
+                  altitude_range=(25.0, 35.0), val_fraction=VAL_FRACTION, progress=False)
+    return root / "triplets"
