@@ -62,7 +62,7 @@ def parse_floats(text: str | None, n: int | tuple[int, ...], option: str) -> tup
 
 def az_convention_help(what: str) -> str:
     """The --az-convention help of a command; `what`: which azimuths it converts ("--az is")."""
-    return (f"How {what} measured: compass (deg clockwise from north) or martian (the paper's: deg "
+    return (f"How {what} measured: compass (deg clockwise from north, default) or martian (the paper's: deg "
             "counterclockwise from east).")
 
 

@@ -41,7 +41,7 @@ def register(app: typer.Typer) -> None:
         sun: Optional[str] = typer.Option(None, "--sun", help="A fixed flight sun EL,AZ in degrees (elevation above "
                                           "the horizon, azimuth clockwise from north) instead of --date/--lmst."),
         map_lmst: str = typer.Option("15:00", "--map-lmst", help="Without --map: the rendered map is imaged at this "
-                                     "LMST (HH:MM) on --date."),
+                                     "LMST (HH:MM[:SS]) on --date."),
         map_sun: Optional[str] = typer.Option(None, "--map-sun", help="The map's sun EL,AZ in degrees (elevation, "
                                               "azimuth clockwise from north): without --map the rendered map's, instead "
                                               "of --map-lmst; with --map the given map's, over its metadata (for --relight)."),

@@ -66,7 +66,8 @@ def register(app: typer.Typer) -> None:
                                              "(the `config` block of a pose JSON); the flags above override it."),
         matcher: str = typer.Option(default, "--matcher", help=f"One of {', '.join(MATCHERS)}; default "
                                     f"{default_note}."),
-        weights: Optional[Path] = typer.Option(None, "--weights", help="Checkpoint file for loftr/geoloftr."),
+        weights: Optional[Path] = typer.Option(None, "--weights", help="Checkpoint file for loftr/geoloftr "
+                                               "(default: the shipped one; with --relight the one trained on relit maps)."),
         out_path: Optional[Path] = typer.Option(None, "--out", help="Write the pose JSON here (default: print "
                                                 "it on stdout)."),
         viz: Optional[Path] = typer.Option(None, "--viz", help="Write a PNG of the matches (inliers green) and "

@@ -9,7 +9,7 @@ from pathlib import Path
 import typer
 
 from martian_cli.blender import RenderSettings
-from martian_cli.dataset import dataset_config, render_dataset
+from martian_cli.dataset import DatasetConfig, dataset_config, render_dataset
 from martian_cli.errors import UserError
 from martian_cli.fileio import check_writable, read_json
 from martian_cli.frames import PinholeCamera, camera_from_dict
@@ -18,7 +18,12 @@ from martian_cli.render import MapRequest, ObservationRequest, render
 from .common import az_convention_help, out, parse_floats, parse_size, user_errors
 
 ENGINE_HELP = "Renderer: cycles (path traced, default) or workbench (fast preview, not physically shaded)."
-DEVICE_HELP = "Cycles device: auto (GPU if Cycles finds one), cpu or gpu."
+DEVICE_HELP = "Cycles device: auto (GPU if Cycles finds one, default), cpu or gpu."
+_DS = DatasetConfig()  # render dataset's defaults, which its options' help states
+
+
+def _degrees(values) -> str:
+    return ",".join(f"{v:g}" for v in values)
 AZ_CONV_HELP = az_convention_help("--az is")
 
 
@@ -155,16 +160,20 @@ def register(app: typer.Typer) -> None:
         roll: str = typer.Option(None, "--roll", help="Roll range LO,HI, degrees (default 0,0)."),
         obs_el: str = typer.Option(None, "--obs-el", help="Observation sun elevation, degrees: EL fixed or LO,HI per observation (default 40)."),
         obs_az: str = typer.Option(None, "--obs-az", help="Observation sun azimuth, degrees: AZ fixed or LO,HI per observation (default 180)."),
-        map_el: str = typer.Option(None, "--map-el", help="Map sun elevations, degrees: a list 30,60,90 or START:STOP:STEP."),
-        map_az: str = typer.Option(None, "--map-az", help="Map sun azimuths, degrees: a list 0,90,180,270 or START:STOP:STEP, e.g. 0:360:22.5."),
+        map_el: str = typer.Option(None, "--map-el", help="Map sun elevations, degrees: a list 30,60,90 or START:STOP:STEP "
+                                  f"(default {_degrees(_DS.map_sun_el_deg)}; every elevation x every azimuth is a "
+                                  "whole-site map, elevation 90 once)."),
+        map_az: str = typer.Option(None, "--map-az", help="Map sun azimuths, degrees: a list 0,90,180,270 or START:STOP:STEP, e.g. "
+                                  f"0:360:22.5 (default {_degrees(_DS.map_sun_az_deg)})."),
         res: float = typer.Option(None, "--res", help="Map resolution, metres per pixel (default the site ortho's)."),
         region: str = typer.Option(None, "--region", help="Map region XMIN,YMIN,XMAX,YMAX, world metres (default the whole site)."),
         az_convention: str = typer.Option(None, "--az-convention", help=az_convention_help("--obs-az and --map-az are")),
         engine: str = typer.Option(None, "--engine", help=ENGINE_HELP),
         device: str = typer.Option(None, "--device", help=DEVICE_HELP),
         samples: int = typer.Option(None, "--samples", help="Cycles samples per pixel (default 16)."),
-        denoise: bool = typer.Option(None, "--denoise/--no-denoise", help="OpenImageDenoise after sampling."),
-        bits: int = typer.Option(None, "--bits", help="Image bit depth, 8 or 16."),
+        denoise: bool = typer.Option(None, "--denoise/--no-denoise", help="OpenImageDenoise after sampling "
+                                     f"(default {'on' if _DS.render.denoise else 'off'})."),
+        bits: int = typer.Option(None, "--bits", help=f"Image bit depth, 8 or 16 (default {_DS.bits})."),
     ):
         """Render a dataset: N sampled observations and a grid of maps (sun elevations x azimuths),
         deterministic for a seed, sharded across processes, resumable (manifest.json)."""
