@@ -253,8 +253,20 @@ def solar_irradiance_w_m2(utc: dt.datetime | None = None) -> float:
     return MEAN_IRRADIANCE_W_M2 * (MEAN_DISTANCE_AU / r) ** 2
 
 
+_LEAP_RE = re.compile(r"^(\d{4}-\d{2}-\d{2}[T ]23:59:)60(\.0*)?(Z|[+-]00:00)?$")
+
+
 def parse_utc(text: str) -> dt.datetime:
     """ISO 8601 UTC ('2031-05-10T12:00:00Z', an offset, or naive = UTC) -> aware UTC datetime."""
+    leap = _LEAP_RE.match(text.strip())
+    if leap:  # 23:59:60, which datetime cannot hold: one second after 23:59:59, if the table has it
+        when = parse_utc(leap[1] + "59" + (leap[3] or "")) + dt.timedelta(seconds=1)
+        if when.date() not in _LEAP_DATES:
+            last = _LEAP_DATES[-1] - dt.timedelta(days=1)
+            raise UserError(f"UTC {text!r}: not a leap second (the last was {last.isoformat()}T23:59:60Z)")
+        # the instant after 23:59:59 reads as 00:00:00 of the next day, whose TAI-UTC has the new second:
+        # 1 s later in TT, which moves the sun by 0.004 deg
+        return when
     try:
         when = dt.datetime.fromisoformat(text.strip())
     except ValueError:

@@ -247,3 +247,12 @@ def test_cli_at_a_pole_the_azimuth_is_undefined(cli):
     assert res.exit_code == 0 and json.loads(res.output)["azimuth_deg"] is None
     res = cli("--lat", "-90", "--lon", "10", "--utc", "2031-05-10T12:00:00Z")
     assert res.exit_code == 0 and "azimuth    undefined at a pole" in res.output
+
+
+def test_a_real_leap_second_is_a_utc_and_a_made_up_one_is_refused():
+    """23:59:60 exists on leap-second days (IERS): the instant after 23:59:59, within 1 s."""
+    after = sun.parse_utc("2016-12-31T23:59:60Z")
+    assert after == dt.datetime(2017, 1, 1, tzinfo=dt.timezone.utc)
+    assert sun.parse_utc("2012-06-30T23:59:60") == dt.datetime(2012, 7, 1, tzinfo=dt.timezone.utc)
+    with pytest.raises(UserError, match="not a leap second"):
+        sun.parse_utc("2016-12-30T23:59:60Z")
