@@ -34,6 +34,10 @@ PROJ_STD_PARALLEL1, PROJ_FALSE_EASTING, PROJ_FALSE_NORTHING = 3078, 3082, 3083
 PROJ_CENTER_LONG, PROJ_CENTER_LAT = 3088, 3089
 USER_DEFINED, CT_EQUIRECTANGULAR, LINEAR_METER, ANGULAR_DEGREE = 32767, 17, 9001, 9102
 
+# Heights no Mars DTM holds: the Hellas floor is about -8.2 km and Olympus Mons about +21.9 km on the MOLA
+# areoid. Values beyond are an untagged no-data value (-9999, -32768, -3.4e38) read as ground.
+MARS_ELEVATION_RANGE_M = (-9000.0, 22000.0)
+
 
 @dataclass
 class Raster:
@@ -299,7 +303,8 @@ def read_geotiff(path: str | os.PathLike, window: tuple[int, int, int, int] | No
     Windows of tiled or striped files decode only the segments they touch, so multi-GB mosaics can be
     cropped on a laptop. Float rasters come back as float32 with no-data as NaN. `elevation`: the caller
     reads heights, so every raster (unsigned integers too) comes back as float32 with its GDAL no-data
-    value as NaN; otherwise unsigned-integer images keep their type and values.
+    value as NaN; otherwise unsigned-integer images keep their type and values. Elevations no Mars
+    DTM holds (`MARS_ELEVATION_RANGE_M`) are refused.
     """
     path = check_file(path, "a GeoTIFF file")
     try:
@@ -334,7 +339,26 @@ def read_geotiff(path: str | os.PathLike, window: tuple[int, int, int, int] | No
         data = data.astype(np.float32)
         if declared:
             data[data == np.float32(nd)] = np.nan
+    if elevation:
+        _check_mars_elevations(path, data)
     return Raster(data, grid.window(c0, r0, w, h))
+
+
+def _check_mars_elevations(path: Path, data: np.ndarray) -> None:
+    """Refuse finite heights outside `MARS_ELEVATION_RANGE_M` (tagged no-data is NaN by now)."""
+    finite = data[np.isfinite(data)]
+    if not finite.size:
+        return
+    lo, hi = float(finite.min()), float(finite.max())
+    if lo < MARS_ELEVATION_RANGE_M[0]:
+        value, side = lo, "below"
+    elif hi > MARS_ELEVATION_RANGE_M[1]:
+        value, side = hi, "above"
+    else:
+        return
+    text = f"{value:.10g}"
+    raise UserError(f"{path}: holds {text} m, {side} any Mars elevation: a no-data value without its tag? tag it: "
+                    f"gdal_edit.py -a_nodata {text} {path}")
 
 
 def _map_depth_of(path: Path) -> tuple[str, Path] | None:

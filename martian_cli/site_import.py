@@ -5,7 +5,8 @@ The site lives in the ortho's CRS and on the ortho's own pixel lattice, so the o
 pixel wherever the CRSs agree (no interpolation blur in the image the matchers see). The DTM grid covers
 the same bounds with posts of k ortho pixels (k = the rounded resolution ratio, 4 for HiRISE 1 m / 0.25 m),
 so every DTM post is exactly k x k ortho pixels; the smooth DTM takes the bilinear resampling.
-The site's ortho is 8-bit like a synthetic site's, with DN 0 as no-data (HiRISE's CORE_NULL).
+The site's ortho is 8-bit like a synthetic site's, with DN 0 as no-data (HiRISE's CORE_NULL), tagged so
+(GDAL_NODATA) for every reader.
 """
 
 from __future__ import annotations
@@ -21,11 +22,8 @@ from .errors import UserError
 from .frames import Grid, MarsCRS
 from .geotiff import Raster, read_geotiff, read_grid
 from .hirise import label_grid, product_label, read_hirise_dtm, read_hirise_ortho
-from .layout import SITE_FILES, SITE_JSON
 from .site import resample_to
-from .site_folder import Site, write_site
-
-_SITE_ENTRIES = {SITE_JSON} | {rel.split("/")[0] for rel, _ in SITE_FILES.values()}
+from .site_folder import Site, check_out_folder, write_site
 
 
 @dataclass
@@ -66,19 +64,6 @@ def open_product(path: str | os.PathLike, role: str) -> Product:
     label_path, label = product_label(path)
     pid = label.get("PRODUCT_ID")
     return Product(path, role, fmt, label_grid(label, label_path), None if pid is None else str(pid))
-
-
-def check_out_folder(folder: str | os.PathLike) -> None:
-    """Refuse an --out that would mix a site into unrelated files; an existing site may be overwritten."""
-    folder = Path(folder)
-    if folder.exists() and not folder.is_dir():
-        raise UserError(f"{folder}: is a file; --out must be a folder")
-    if not folder.is_dir() or (folder / SITE_JSON).exists():
-        return
-    foreign = sorted(p.name for p in folder.iterdir()
-                     if p.name not in _SITE_ENTRIES and not p.name.startswith(".tmp-"))
-    if foreign:
-        raise UserError(f"{folder}: is not empty and not a site (it has {foreign[0]}); choose a new or empty --out folder")
 
 
 def grid_window(grid: Grid, bounds, pad: int = 0) -> tuple[int, int, int, int] | None:
@@ -157,6 +142,12 @@ def site_grids(dtm_grid: Grid, ortho_grid: Grid, center_latlon=None, size_m: flo
         y0 = snap(yc + 0.5 * ny * post, round, ortho_grid.y0)
         crop = (x0, y0 - ny * post, x0 + nx * post, y0)
         tol = 0.5 * res
+        width, height = overlap[2] - overlap[0], overlap[3] - overlap[1]
+        if nx * post > min(width, height) + tol:  # no centre would fit it
+            fits = math.floor(min(width, height) / post + 1e-6) * post
+            raise UserError(f"the {size_m:g} m crop is larger than the products: the DTM and ortho both cover only "
+                            f"{width:.1f} x {height:.1f} m ({_latlon_text(overlap, crs)}); choose a --size of at "
+                            f"most {fits:g} m")
         if (crop[0] < overlap[0] - tol or crop[1] < overlap[1] - tol
                 or crop[2] > overlap[2] + tol or crop[3] > overlap[3] + tol):
             raise UserError(f"the {size_m:g} m crop ({_latlon_text(crop, crs)}) lies outside the products; "
@@ -182,9 +173,16 @@ def import_site(dtm_path: str | os.PathLike, ortho_path: str | os.PathLike, out_
     GBs: crop instead).
     """
     out_dir = Path(out_dir)
-    check_out_folder(out_dir)
     dtm = open_product(dtm_path, "dtm")
     ortho = open_product(ortho_path, "ortho")
+    recipe = {  # what makes the site: rerunning the same import may rewrite it, another may not
+        "source": "import",
+        "products": [{"role": p.role, "path": str(p.path.resolve()), "format": p.format,
+                      "product_id": p.product_id, "res_m": p.grid.res} for p in (dtm, ortho)],
+        "crop": ("overlap of both products" if center_latlon is None and size_m is None else
+                 {"center_latlon": list(center_latlon) if center_latlon else None, "size_m": size_m}),
+    }
+    check_out_folder(out_dir, recipe)
     dtm_grid, ortho_grid = site_grids(dtm.grid, ortho.grid, center_latlon, size_m)
 
     dtm_data = resample_to(_read_covering(dtm, dtm_grid), dtm_grid, label="resampling DTM")
@@ -199,18 +197,14 @@ def import_site(dtm_path: str | os.PathLike, ortho_path: str | os.PathLike, out_
 
     lat, lon = dtm_grid.crs.to_latlon(*dtm_grid.center)
     provenance = {
-        "source": "import",
-        "products": [{"role": p.role, "path": str(p.path.resolve()), "format": p.format,
-                      "product_id": p.product_id, "res_m": p.grid.res} for p in (dtm, ortho)],
-        "crop": ("overlap of both products" if center_latlon is None and size_m is None else
-                 {"center_latlon": list(center_latlon) if center_latlon else None, "size_m": size_m}),
+        **recipe,
         "resampling": f"ortho on its own lattice; DTM posts of {round(dtm_grid.res / ortho_grid.res)} ortho "
                       "pixels, bilinear; DTM NaN = no-data",
         "ortho_stretch": stretch,
     }
     return write_site(out_dir, name or out_dir.resolve().name, float(lat), float(lon),
                       {"dtm": Raster(dtm_data, dtm_grid), "ortho": Raster(ortho_dn, ortho_grid)}, provenance,
-                      extra={"ortho_nodata": 0})
+                      extra={"ortho_nodata": 0}, nodata={"ortho": 0})
 
 
 def _to_dn(ortho: np.ndarray) -> tuple[np.ndarray, list[float] | None]:

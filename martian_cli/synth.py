@@ -17,7 +17,7 @@ from .errors import UserError
 from .frames import MARS_RADIUS_M, Grid, MarsCRS
 from .geotiff import Raster
 from .shading import shade
-from .site_folder import Site, write_site
+from .site_folder import Site, check_out_folder, write_site
 from .synth_landforms import (
     CRATER_D_RANGE_M,
     CRATER_SFD_SLOPE,
@@ -93,6 +93,14 @@ def synth_site(out_dir: str | os.PathLike, seed: int = 0, size_m: float = 512.0,
     if seed < 0:
         raise UserError(f"seed {seed} must be a non-negative integer")
     name = name or f"synth-seed{seed}-{int(size_m)}m"
+    recipe = {  # what makes the site: rerunning the same command may rewrite it, another may not
+        "generator": "martian_cli.synth.synth_site",
+        "seed": seed,
+        "parameters": {"size_m": size_m, "bake_sun": list(bake_sun) if bake_sun else None,
+                       "center_lat": center_lat, "center_lon": center_lon, "style": asdict(style),
+                       "stereo_failures": stereo_failures},
+    }
+    check_out_folder(out_dir, recipe)
 
     crs = MarsCRS(MARS_RADIUS_M, center_lat, center_lon)
     x0 = -0.5 * size_m
@@ -132,11 +140,7 @@ def synth_site(out_dir: str | os.PathLike, seed: int = 0, size_m: float = 512.0,
 
     crater_rows = _crater_rows(craters, truth_grid)
     provenance = {
-        "generator": "martian_cli.synth.synth_site",
-        "seed": seed,
-        "parameters": {"size_m": size_m, "bake_sun": list(bake_sun) if bake_sun else None,
-                       "center_lat": center_lat, "center_lon": center_lon, "style": asdict(style),
-                       "stereo_failures": stereo_failures},
+        **recipe,
         "truth": {"res_m": TRUTH_RES_M, "base_elevation_m": BASE_ELEVATION_M,
                   "albedo": "float32 normal albedo 0..1",
                   "crater_sfd": {"d_range_m": list(CRATER_D_RANGE_M), "cumulative_slope": CRATER_SFD_SLOPE},

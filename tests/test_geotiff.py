@@ -249,3 +249,32 @@ def test_gdal_compressions_are_read(tmp_path, compress, exact):
     else:
         assert np.abs(got.astype(int) - data).mean() < 8
     np.testing.assert_array_equal(read_geotiff(tmp_path / "c.tif", (32, 16, 20, 30)).data, got[16:46, 32:52])
+
+
+@pytest.mark.parametrize("dtype, hole, side", [(np.float32, -9999, "below"), (np.int16, -32768, "below"),
+                                               (np.float32, -3.4028235e38, "below"), (np.int16, 30000, "above")])
+def test_elevations_no_mars_dtm_holds_are_refused(tmp_path, dtype, hole, side):
+    """Found by probing: a DTM whose no-data (-9999, int16 -32768) had no tag was read as ground, and
+    relight left bright and dark blobs at its holes with high confidence."""
+    grid = Grid(0.0, 30.0, 1.0, 40, 30, CRS)
+    data = np.full((30, 40), -2500, dtype)
+    data[10:14, 5:9] = hole
+    path = write_geotiff(tmp_path / "dtm.tif", data, grid)
+    with pytest.raises(UserError) as err:
+        read_geotiff(path, elevation=True)
+    text = f"{float(np.asarray(hole, dtype)):.10g}"
+    assert str(err.value) == (f"{path}: holds {text} m, {side} any Mars elevation: a no-data value without its tag? "
+                              f"tag it: gdal_edit.py -a_nodata {text} {path}")
+    assert read_geotiff(path, (20, 0, 20, 30), elevation=True).data.max() == -2500  # a window without holes reads
+    if dtype is np.int16:
+        assert read_geotiff(path).data.min() == min(hole, -2500)  # not as elevation: the values as stored
+    from martian_cli.geotiff import TAG_GDAL_NODATA, TAG_PIXEL_SCALE, TAG_TIEPOINT, _geokeys
+
+    d, dbl, asc = _geokeys(CRS)  # write_geotiff tags floats' no-data as NaN: this tag is the one a user set
+    tagged = tmp_path / "tagged.tif"
+    tifffile.imwrite(tagged, data, extratags=[(TAG_PIXEL_SCALE, "d", 3, (1.0, 1.0, 0.0), True),
+                                              (TAG_TIEPOINT, "d", 6, (0, 0, 0, 0.0, 30.0, 0.0), True),
+                                              (34735, "H", len(d), d, True), (34736, "d", len(dbl), dbl, True),
+                                              (34737, "s", 0, asc, True), (TAG_GDAL_NODATA, "s", 0, text, True)])
+    heights = read_geotiff(tagged, elevation=True).data
+    assert np.isnan(heights[10:14, 5:9]).all() and np.nanmax(heights) == -2500

@@ -96,3 +96,24 @@ def test_help_states_units():
     assert "metres" in imp and "degrees" in imp
     syn = runner.invoke(app, ["site", "synth", "--help"]).output
     assert "metres" in syn and "clockwise" in syn and "north" in syn
+
+
+def test_rewrites_only_the_same_site(tmp_path, products):
+    """Found by probing: `site synth` / `site import` silently replaced another site in --out (another
+    seed, or an imported crop whose products may be gone)."""
+    pytest.importorskip("martian_cli.synth")
+    dtm, ortho = products
+    out = tmp_path / "s"
+    synth = ["site", "synth", "--seed", "7", "--size", "32", "--out", str(out)]
+    assert runner.invoke(app, synth).exit_code == 0
+    assert runner.invoke(app, synth).exit_code == 0  # rerunning the same command rewrites its site
+    before = (out / "site.json").read_text()
+    assert_one_line_error(runner.invoke(app, [*synth[:3], "9", *synth[4:]]),
+                          "holds another site, 'synth-seed7-32m' (synthetic, seed 7, 32 m), not the one this command "
+                          "makes (synthetic, seed 9, 32 m); choose another --out, or remove the folder to replace it")
+    assert_one_line_error(runner.invoke(app, [*synth, "--bake-sun", "30,90"]),
+                          "(synthetic, seed 7, 32 m; its parameters.bake_sun differs)")
+    assert_one_line_error(runner.invoke(app, ["site", "import", "--dtm", str(dtm), "--ortho", str(ortho),
+                                              "--size", "20", "--out", str(out)]),
+                          "not the one this command makes (imported from DTEEC_CLI.IMG + ESP_CLI_ORTHO.JP2)")
+    assert (out / "site.json").read_text() == before

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import json
+import math
+import re
+
 import numpy as np
 import pytest
 from test_hirise import DTM_SCALE, LINE_OFF, SAMPLE_OFF, write_dtm_img, write_ortho
 
 from martian_cli.errors import UserError
 from martian_cli.frames import MARS_RADIUS_M, Grid, MarsCRS
-from martian_cli.geotiff import write_geotiff
+from martian_cli.geotiff import read_nodata, write_geotiff
 from martian_cli.hirise import read_hirise_dtm, read_hirise_ortho
 from martian_cli.site import load_site
 from martian_cli.site_import import bounds_in, grid_window, import_site
@@ -139,8 +143,12 @@ def test_bad_crops_raise_user_errors(tmp_path, products):
     out = tmp_path / "site"
     with pytest.raises(UserError, match="lies outside the products; the DTM and ortho both cover lat"):
         import_site(dtm_path, ortho_path, out, center_latlon=(lat + 0.01, lon), size_m=50)
-    with pytest.raises(UserError, match="lies outside"):
+    # found by probing: a crop larger than the products was said to lie outside them
+    with pytest.raises(UserError, match=r"500 m crop is larger than the products: the DTM and ortho both cover only "
+                                        r"101\.0 x 121\.2 m \(lat .*\); choose a --size of at most [0-9.]+ m") as err:
         import_site(dtm_path, ortho_path, out, center_latlon=(lat, lon), size_m=500)
+    fits = float(re.search(r"at most ([0-9.]+) m", str(err.value)).group(1))
+    assert import_site(dtm_path, ortho_path, tmp_path / "fits", size_m=fits).dtm().grid.width == 100
     with pytest.raises(UserError, match="--center needs --size"):
         import_site(dtm_path, ortho_path, out, center_latlon=(lat, lon))
     with pytest.raises(UserError, match="latitude 95"):
@@ -166,5 +174,55 @@ def test_out_folder_is_checked(tmp_path, products):
     with pytest.raises(UserError, match="not empty and not a site"):
         import_site(dtm_path, ortho_path, foreign, size_m=20)
     site = import_site(dtm_path, ortho_path, tmp_path / "site", size_m=20)
-    again = import_site(dtm_path, ortho_path, site.folder, size_m=30)  # an existing site is replaced
-    assert again.dtm().grid.width == 30
+    again = import_site(dtm_path, ortho_path, site.folder, size_m=20)  # the same import rewrites its site
+    assert again.dtm().grid.width == 20
+
+
+def test_another_site_is_not_replaced(tmp_path, products):
+    """Found by probing: an --out holding another site (another crop, or a synthetic one) was replaced
+    without a word, losing an imported crop whose products may be gone."""
+    dtm_path, ortho_path = products
+    site = import_site(dtm_path, ortho_path, tmp_path / "site", size_m=20)
+    before = (site.folder / "site.json").read_text()
+    with pytest.raises(UserError, match=r"holds another site, 'site' \(imported from DTEEC_TEST.IMG \+ "
+                                        r"ESP_TEST_RED_A_01_ORTHO.JP2\), not the one this command makes \(imported "
+                                        r"from .*; its crop.size_m differs\); choose another --out, or remove"):
+        import_site(dtm_path, ortho_path, site.folder, size_m=30)
+    other = write_ortho(tmp_path / "OTHER_ORTHO.JP2", np.full((480, 400), 90, np.uint8))
+    with pytest.raises(UserError, match=r"makes \(imported from DTEEC_TEST.IMG \+ OTHER_ORTHO.JP2\)"):
+        import_site(dtm_path, other, site.folder, size_m=20)
+    assert (site.folder / "site.json").read_text() == before
+    meta = json.loads(before)
+    meta["provenance"] = {"generator": "martian_cli.synth.synth_site", "seed": 7, "parameters": {"size_m": 64.0}}
+    (site.folder / "site.json").write_text(json.dumps(meta))
+    with pytest.raises(UserError, match=r"'site' \(synthetic, seed 7, 64 m\), not the one this command makes "
+                                        r"\(imported from "):
+        import_site(dtm_path, ortho_path, site.folder, size_m=20)
+
+
+def test_imported_ortho_carries_its_no_data_tag(tmp_path, products):
+    """Found by probing: the import recorded the ortho's no-data only in site.json, so relight and localize
+    read a no-data collar of ortho.tif as image."""
+    rasterio = pytest.importorskip("rasterio")
+    dtm_path, ortho_path = products
+    src = read_hirise_ortho(ortho_path)
+    dn = np.nan_to_num(src.data).astype(np.uint8)
+    dn[:, : dn.shape[1] // 2] = 0  # a collar over half the map
+    write_geotiff(tmp_path / "collar.tif", dn, src.grid, nodata=0)
+    site = import_site(dtm_path, tmp_path / "collar.tif", tmp_path / "site")
+    assert (site.ortho().data == 0).mean() == pytest.approx(0.5, abs=0.05)
+    assert read_nodata(site.path("ortho")) == 0
+    assert math.isnan(read_nodata(site.path("dtm")))  # the DTM keeps NaN as no-data
+    with rasterio.open(site.path("ortho")) as o, rasterio.open(site.path("dtm")) as d:
+        assert o.nodata == 0 and math.isnan(d.nodata)
+
+
+def test_a_dtm_with_an_untagged_no_data_value_is_refused(tmp_path, products):
+    _, ortho_path = products
+    grid = read_hirise_ortho(ortho_path).grid
+    dtm = np.full((grid.height // 4, grid.width // 4), -2500.0, np.float32)
+    dtm[:5] = -9999.0  # no-data without its tag
+    write_geotiff(tmp_path / "dtm.tif", dtm, Grid(grid.x0, grid.y0, 4 * grid.res, dtm.shape[1], dtm.shape[0], grid.crs))
+    with pytest.raises(UserError, match="holds -9999 m, below any Mars elevation.*gdal_edit.py -a_nodata -9999"):
+        import_site(tmp_path / "dtm.tif", ortho_path, tmp_path / "site")
+    assert not (tmp_path / "site").exists()

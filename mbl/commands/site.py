@@ -7,7 +7,7 @@ from pathlib import Path
 import typer
 
 from martian_cli.site_folder import Site
-from martian_cli.site_import import check_out_folder, import_site
+from martian_cli.site_import import import_site
 
 from .common import out, parse_floats, user_errors
 
@@ -33,7 +33,8 @@ def _print_site(site: Site) -> None:
 def import_cmd(
     dtm: Path = typer.Option(..., help="DTM: HiRISE DTEEC/DTEED .IMG (PDS3), or a GeoTIFF of elevation in metres."),
     ortho: Path = typer.Option(..., help="Orthoimage: HiRISE *_ORTHO.JP2 with its .LBL beside it, or a GeoTIFF."),
-    out_dir: Path = typer.Option(..., "--out", help="Site folder to write (new, empty, or an existing site)."),
+    out_dir: Path = typer.Option(..., "--out", help="Site folder to write: new, empty, or the site this same "
+                                                    "command wrote (rewritten)."),
     center: str = typer.Option(None, help="Crop centre LAT,LON: planetocentric degrees north, degrees east."),
     size: float = typer.Option(None, help="Side of the square crop in metres (needs --center, or centres on the overlap)."),
     name: str = typer.Option(None, help="Site name (default: the --out folder's name)."),
@@ -46,7 +47,8 @@ def import_cmd(
 @site_app.command("synth")
 @user_errors
 def synth_cmd(
-    out_dir: Path = typer.Option(..., "--out", help="Site folder to write (new, empty, or an existing site)."),
+    out_dir: Path = typer.Option(..., "--out", help="Site folder to write: new, empty, or the site this same "
+                                                    "command wrote (rewritten)."),
     seed: int = typer.Option(0, help="Random seed; the same seed gives the same site."),
     size: float = typer.Option(512.0, help="Side of the square site in metres (whole metres, 32..2048)."),
     bake_sun: str = typer.Option(None, help="Bake acquisition shading into the ortho: EL,AZ in degrees (elevation "
@@ -65,7 +67,6 @@ def synth_cmd(
 
     style = SiteStyle(craters=craters, rocks=rocks, sand=sand, relief=relief)
     style.check()
-    check_out_folder(out_dir)
     _print_site(synth_site(out_dir, seed=seed, size_m=size, bake_sun=sun, style=style,
                            stereo_failures=stereo_failures))
 
