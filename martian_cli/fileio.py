@@ -10,7 +10,7 @@ import stat
 import tempfile
 from pathlib import Path
 
-from .layout import companions_of
+from .layout import MAPS, QUERIES, SITE_FILES, SITE_JSON, companions_of, map_files, query_files
 
 
 @contextlib.contextmanager
@@ -249,9 +249,21 @@ def check_writable(path: str | os.PathLike, option: str, folder: bool = False) -
     return path
 
 
+def check_tif_path(path: str | os.PathLike, option: str, what: str) -> Path:
+    """An output path for a GeoTIFF (.tif or .tiff), or a one-line UserError: a GeoTIFF under another
+    name (a query's .png) would be read as what that name says."""
+    from .errors import UserError
+
+    path = Path(path)
+    if path.suffix.lower() not in (".tif", ".tiff"):
+        raise UserError(f"{option} {path}: give a .tif path for {what}")
+    return path
+
+
 def check_outputs(outputs: dict, inputs) -> None:
     """Refuse output paths that would overwrite an input of the same command or a file named from it (its
-    sidecar; a map's depth and truth depth, which readers take as that map's by name).
+    sidecar; a map's depth and truth depth, which readers take as that map's by name), or an existing file
+    of a site or render folder, whoever's input it is (`kept_by_a_folder`).
 
     outputs: option label -> path (None: not written); inputs: paths (None skipped). Paths are compared
     resolved, so `./a.tif`, `a.tif` and a symlink to it are the same file.
@@ -271,8 +283,87 @@ def check_outputs(outputs: dict, inputs) -> None:
         if p is None:
             continue
         r = Path(p).resolve()
-        if r in protected:
-            raise UserError(f"{option} {p}: is {protected[r]}; writing there would overwrite it, give another path")
+        what = protected.get(r) or kept_by_a_folder(p)
+        if what:
+            raise UserError(f"{option} {p}: is {what}; writing there would overwrite it, give another path")
         if r in seen:
             raise UserError(f"{option} {p}: {seen[r]} writes there too; give two different paths")
         seen[r] = option
+
+
+_SITE_LAYERS = {"dtm": "the DTM", "ortho": "the ortho", "truth_surface": "the true surface",
+                "truth_albedo": "the true albedo"}
+
+
+def kept_by_a_folder(path: str | os.PathLike) -> str | None:
+    """What the existing file `path` is to a site or render folder ("the true surface of the site in
+    s7/ (site.json)"), or None: not an existing file, or no such folder's.
+
+    A site's file is one its site.json lists, site.json sitting in the file's folder or one or two up (a
+    site.json that does not read still marks a site: its files under the standard names count); a
+    render's is a map or query image or a file named from it whose sidecar says it was rendered. Both are
+    looked for around the path as given (the message names the folders so) and around its target.
+    """
+    path = Path(path)
+    if not path.is_file():
+        return None
+    real = path.resolve()
+    return _site_owner(real, [path, real]) or _render_owner(real, [path, real])
+
+
+def _site_owner(real: Path, places: list[Path]) -> str | None:
+    read: set[Path] = set()
+    for place in places:
+        for folder in list(place.parents)[:3]:
+            site_json = folder / SITE_JSON
+            if not site_json.is_file() or site_json.resolve() in read:
+                continue
+            read.add(site_json.resolve())
+            if site_json.resolve() == real:
+                return f"the description of the site in {folder}/"
+            for layer, rel in _site_files(site_json).items():
+                if (folder / rel).resolve() == real:
+                    what = _SITE_LAYERS.get(layer, f"the {layer} file")
+                    return f"{what} of the site in {folder}/ ({SITE_JSON})"
+    return None
+
+
+def _site_files(site_json: Path) -> dict[str, str]:
+    """Layer -> path in the folder, as site.json lists them; the standard names if it does not read."""
+    try:
+        return {layer: str(entry["path"]) for layer, entry in read_json(site_json)["files"].items()}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return {layer: rel for layer, (rel, _) in SITE_FILES.items()}
+
+
+def _render_owner(real: Path, places: list[Path]) -> str | None:
+    for place in places:
+        folder = place.parent
+        if folder.name == MAPS:
+            files_of, kind, image_is = map_files, "map", "the map image"
+        elif folder.name == QUERIES:
+            files_of, kind, image_is = query_files, "observation", "the query image"
+        else:
+            continue
+        render = folder.parent
+        # the item's name is the file's stem, less what a companion's name adds after an underscore
+        parts = place.stem.split("_")
+        for n in range(len(parts), 0, -1):
+            files = files_of(render, "_".join(parts[:n]))
+            owned = {files.image: image_is, **companions_of(files.image)}
+            hit = next((p for p in owned if p.resolve() == real), None)
+            if hit is None or _kind(files.sidecar) != kind:
+                continue
+            where = f"{files.image.relative_to(render)} of the render in {render}/"
+            return f"{image_is} {where}" if hit == files.image else f"{owned[hit]} of {where}"
+    return None
+
+
+def _kind(sidecar: Path) -> str | None:
+    """A sidecar's "kind" (what wrote the image: "map", "observation"), None if it has none or does not read:
+    one small file, where the render's manifest may list a million queries."""
+    try:
+        meta = read_json(sidecar)
+    except (OSError, ValueError):
+        return None
+    return meta.get("kind") if isinstance(meta, dict) else None

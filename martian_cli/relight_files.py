@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import UserError
-from .fileio import check_outputs, check_writable
+from .fileio import check_outputs, check_tif_path, check_writable
 from .geotiff import integer_valid, read_dtm_cover, read_geotiff, read_grid, read_nodata, write_geotiff
 from .map_sun import required_map_sun
 from .relight import relight
@@ -46,10 +46,10 @@ def relight_geotiff(map_path: str | os.PathLike, dtm_path: str | os.PathLike, ou
     """
     t0 = time.perf_counter()
     config.validate()
-    map_path, dtm_path, out_path = Path(map_path), Path(dtm_path), Path(out_path)
-    if out_path.suffix.lower() not in (".tif", ".tiff"):
-        raise UserError(f"--out {out_path}: give a .tif path for the relit GeoTIFF")
-    conf_path = Path(confidence_path) if confidence_path else out_path.with_name(out_path.stem + "_confidence.tif")
+    map_path, dtm_path = Path(map_path), Path(dtm_path)
+    out_path = check_tif_path(out_path, "--out", "the relit GeoTIFF")
+    conf_path = (check_tif_path(confidence_path, "--confidence", "the confidence raster") if confidence_path
+                 else out_path.with_name(out_path.stem + "_confidence.tif"))
     if conf_path.resolve() == out_path.resolve():
         raise UserError(f"the confidence raster would overwrite the relit map at {out_path}; give another path")
     check_outputs({"--out": out_path, "--confidence": conf_path}, [map_path, dtm_path])

@@ -26,6 +26,7 @@ from .errors import UserError
 from .fileio import (
     atomic_path,
     check_outputs,
+    check_tif_path,
     check_writable,
     file_is_whole,
     parse_shard,
@@ -204,9 +205,8 @@ def sfs_geotiff(map_path, dtm_path, out_path, *, maps=(), map_suns=None, config:
     t0 = time.perf_counter()
     config.validate()
     map_paths = [Path(map_path), *(Path(m) for m in maps)]
-    dtm_path, out_path = Path(dtm_path), Path(out_path)
-    if out_path.suffix.lower() not in (".tif", ".tiff"):
-        raise UserError(f"--out {out_path}: give a .tif path for the refined elevation")
+    dtm_path = Path(dtm_path)
+    out_path = check_tif_path(out_path, "--out", "the refined elevation")
     if len({p.resolve() for p in map_paths}) != len(map_paths):
         raise UserError("a map is given twice; give each map once")
     k, n = parse_shard(shard)

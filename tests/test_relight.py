@@ -375,24 +375,56 @@ def test_cli_bad_input_exits_2_with_one_line_and_writes_nothing(files, case_name
 
 # ------------------------------------------------------------------------ outputs vs inputs (issue 14)
 
-@pytest.mark.parametrize("target, confidence", [("map.tif", None), ("dtm.tif", None), ("map.json", None),
+@pytest.mark.parametrize("target, confidence", [("map.tif", None), ("dtm.tif", None),
                                                 ("relit.tif", "dtm.tif"), ("relit.tif", "map.tif"),
                                                 ("map_depth.tif", None), ("map_truth_depth.tif", None)])
-def test_cli_refuses_an_output_that_is_an_input_or_its_sidecar(files, target, confidence):
-    """An output on an input, its sidecar, or a map's depth or truth depth (localize reads them as that map's
-    by name) is refused in one line, and no file changes."""
+def test_cli_refuses_an_output_that_is_an_input_or_its_companion(files, target, confidence):
+    """An output on an input, or a map's depth or truth depth (localize reads them as that map's by name) is
+    refused in one line, and no file changes."""
     (files / "map.json").write_text(json.dumps({"sun": {"elevation_deg": 20.0, "azimuth_deg": 45.0}}))
     before = {p.name: p.read_bytes() for p in files.iterdir() if p.is_file()}
     extra = [] if confidence is None else ["--confidence", files / confidence]
-    out = files / target if target.endswith(".tif") else files / "map.tif"
-    if target == "map.json":  # the sidecar of a .json --out is itself: give it as the confidence
-        extra, out = ["--confidence", files / "map.json"], files / "relit.tif"
+    out = files / target
     code, text = run([files / "map.tif", "--dtm", files / "dtm.tif", "--map-sun", "20,45", "--query-sun", "40,225",
                       "--out", out, *extra])
     assert code == 2, text
     assert "overwrite" in text and len(text.strip().splitlines()) == 1 and "Traceback" not in text, text
     after = {p.name: p.read_bytes() for p in files.iterdir() if p.is_file()}
     assert after == before
+
+
+@pytest.mark.parametrize("option, target, message", [
+    ("--out", "site/truth/surface.tif", "is the true surface of the site in {tmp}/site/ (site.json); writing there"),
+    ("--out", "site/truth/albedo.tif", "is the true albedo of the site in {tmp}/site/ (site.json); writing there"),
+    ("--out", "site/ortho.tif", "is the ortho of the site in {tmp}/site/ (site.json); writing there"),
+    ("--confidence", "site/truth/surface.tif", "is the true surface of the site in {tmp}/site/"),
+    ("--confidence", "r1/queries/obs_000000.png", "give a .tif path for the confidence raster"),
+    ("--confidence", "r1/maps/map.json", "give a .tif path for the confidence raster"),
+    ("--out", "r1/maps/m1_depth.tif", "is the depth of maps/m1.tif of the render in {tmp}/r1/; writing there")])
+def test_cli_refuses_to_overwrite_a_site_s_or_a_render_s_files(tmp_path, baked_site, option, target, message):
+    """Found by probing: relighting the map of a render onto a site's truth, ortho or a query (any
+    extension for --confidence) replaced it without a word; none of them is this command's input."""
+    site = baked_site.folder
+    (tmp_path / "site").mkdir()
+    for name in ("site.json", "ortho.tif", "dtm.tif", "truth/surface.tif", "truth/albedo.tif"):
+        (tmp_path / "site" / name).parent.mkdir(exist_ok=True)
+        (tmp_path / "site" / name).write_bytes((site / name).read_bytes())
+    (tmp_path / "r1" / "maps").mkdir(parents=True)
+    (tmp_path / "r1" / "queries").mkdir()
+    for name in ("map", "m1"):  # the map relit, and another of the render's
+        (tmp_path / "r1" / "maps" / f"{name}.tif").write_bytes((site / "ortho.tif").read_bytes())
+        (tmp_path / "r1" / "maps" / f"{name}_depth.tif").write_bytes((site / "dtm.tif").read_bytes())
+        (tmp_path / "r1" / "maps" / f"{name}.json").write_text(json.dumps({"kind": "map", "sun": {
+            "elevation_deg": 20.0, "azimuth_deg": 45.0}}))
+    (tmp_path / "r1" / "queries" / "obs_000000.png").write_bytes(b"\x89PNG a query")
+    (tmp_path / "r1" / "queries" / "obs_000000.json").write_text(json.dumps({"kind": "observation"}))
+    before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    outputs = {"--out": tmp_path / "relit.tif", option: tmp_path / target}  # the case's --out replaces relit.tif
+    code, text = run([tmp_path / "r1" / "maps" / "map.tif", "--dtm", tmp_path / "site" / "dtm.tif",
+                      "--query-sun", "40,225", *(a for o, p in outputs.items() for a in (o, p))])
+    assert code == 2 and len(text.strip().splitlines()) == 1 and "Traceback" not in text, text
+    assert f"{option} {tmp_path / target}: " in text and message.format(tmp=tmp_path) in text, text
+    assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before
 
 
 @pytest.mark.parametrize("case", ["out is a folder", "folder is a file"])

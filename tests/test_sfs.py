@@ -278,6 +278,25 @@ def test_bad_input_is_one_line_exit_2_nothing_written(site, tmp_path):
     assert f"{nan}: the map has no valid pixels" in _bad(tmp_path, m, "--dtm", dtm, "--map", nan)
 
 
+@pytest.mark.parametrize("target, message", [
+    ("truth/surface.tif", "--out {site}/truth/surface.tif: is the true surface of the site in {site}/ (site.json)"),
+    ("site.tif", "the record {site}/site.json: is the description of the site in {site}/")])
+def test_the_site_s_own_files_are_not_overwritten(site, tmp_path, target, message):
+    """Found by probing: `sfs ORTHO --out site/truth/surface.tif` replaced the true surface every render uses
+    with a refined product DTM; `--out site/site.tif` would replace site.json with the run's record."""
+    folder = tmp_path / "site"
+    (folder / "truth").mkdir(parents=True)
+    for name in ("site.json", "ortho.tif", "dtm.tif", "truth/surface.tif", "truth/albedo.tif"):
+        (folder / name).write_bytes((site["folder"] / name).read_bytes())
+    before = {p: p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+    result = invoke(folder / "ortho.tif", "--dtm", folder / "dtm.tif", "--map-sun", "30,270", "--out", folder / target,
+                    "--iterations", "1")
+    assert result.exit_code == 2 and len(result.output.strip().splitlines()) == 1, result.output
+    assert message.format(site=folder) in result.output, result.output
+    assert "would overwrite it" in result.output
+    assert {p: p.read_bytes() for p in folder.rglob("*") if p.is_file()} == before  # nothing changed, nothing added
+
+
 def test_a_map_without_contrast_is_warned_of_and_support_needs_an_image(site, tmp_path):
     """Found by probing: a constant map was solved without a word, and pixels no map shows counted as
     supported (a map all no-data was "supported on 99%")."""
