@@ -63,6 +63,9 @@ def relight_geotiff(map_path: str | os.PathLike, dtm_path: str | os.PathLike, ou
     if target_sun is not None and timed:
         raise UserError("give the flight's sun either as --query-sun EL,AZ or as a time (--utc, or --date with "
                         "--lmst), not both")
+    if not timed and (lat is not None or lon is not None):  # they place a time's sun; alone they do nothing
+        raise UserError("--lat/--lon place the sun of --utc or --date with --lmst; with --query-sun they do nothing: "
+                        "drop them")
     when = None
     if target_sun is None:
         if not timed:

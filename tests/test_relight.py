@@ -348,6 +348,7 @@ def _shifted_dtm(files, dx=0.0, lon0=None):
     ("no map sun", ["--map-sun", None], "no acquisition sun"),
     ("malformed sun", ["--query-sun", "40"], "comma-separated"),
     ("unknown azimuth convention", ["--az-convention", "east"], "unknown azimuth convention"),
+    ("a site position with a given sun", ["--lat", "10"], "with --query-sun they do nothing"),
 ])
 def test_cli_bad_input_exits_2_with_one_line_and_writes_nothing(files, case_name, extra, message):
     args = {"--map": str(files / "map.tif"), "--dtm": str(files / "dtm.tif"), "--map-sun": "20,45",
