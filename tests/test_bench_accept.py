@@ -8,8 +8,16 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from martian_cli.errors import UserError
 from mbl.acceptance import FEATURES
-from mbl.bench.accept import calibrate, fit_logistic, lowest_threshold
+from mbl.bench.accept import (
+    calibrate,
+    calibration_rows,
+    check_installable,
+    fit_logistic,
+    lowest_threshold,
+    wrong_rate_bound,
+)
 from mbl.bench.rows import judged, read_rows
 from mbl.cli import app
 
@@ -53,21 +61,32 @@ def test_logistic_fit_separates_and_thresholds_meet_their_targets():
         assert levels["permissive"]["right_kept"] >= levels["default"]["right_kept"] > 0.3, (m, levels)
 
 
-def _folder(tmp_path, rows):
-    (tmp_path / "b" / "rows").mkdir(parents=True)
-    (tmp_path / "b" / "rows" / "0-of-1.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
-    return tmp_path / "b"
+CONFIG = {"experiment": "sun-az", "protocol": {"site_seed": 100}, "matchers": {"sift": "sift", "disk-lg": "disk"}}
+
+
+def _folder(tmp_path, rows, name="b", config=CONFIG):
+    (tmp_path / name / "rows").mkdir(parents=True)
+    (tmp_path / name / "rows" / "0-of-1.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    (tmp_path / name / "config.json").write_text(json.dumps(config))
+    return tmp_path / name
+
+
+def _separable(n=800):
+    """_rows whose wrong poses all fail plausibility (inliers inside 2% of the query): none is ever ok."""
+    return [{**r, "ev_hull_share": 0.0} if r["pose_error_m"] > 5 else r for r in _rows(n)]
 
 
 def test_cli_writes_the_calibration_and_install_replaces_localizes(tmp_path, monkeypatch):
-    folder = _folder(tmp_path, _rows())
+    folder = _folder(tmp_path, _separable())
     installed = tmp_path / "acceptance.json"
     monkeypatch.setattr("mbl.bench.accept.CALIBRATION_FILE", installed)
     res = CliRunner().invoke(app, ["bench", "accept", str(folder), "--out", str(tmp_path / "acc"), "--install"])
     assert res.exit_code == 0, res.output
     cal = json.loads((tmp_path / "acc" / "accept.json").read_text())
     assert json.loads(installed.read_text()) == cal
-    assert "| SIFT |" in (tmp_path / "acc" / "accept.md").read_text()
+    md = (tmp_path / "acc" / "accept.md").read_text()
+    assert "| SIFT |" in md and "| bound | target shown |" in md
+    assert "default 467 ok, 0 wrong, bound 0.6% (target shown: yes)" in md
     assert (tmp_path / "acc" / "accept.png").read_bytes()[:4] == b"\x89PNG"
 
 
@@ -140,7 +159,7 @@ def test_check_judges_new_rows_by_the_installed_calibration_and_names_rows_it_wa
     fooled = {**fresh[0], "query": 1000, "num_inliers": 500, "ev_inlier_ratio": 0.6, "ev_hull_share": 0.6,
               "ev_runner_up_inliers": 0, "position_sigma_m": 0.05, "pose_error_m": 40.0}  # a confident wrong pose
     (tmp_path / "new").mkdir()
-    new = _folder(tmp_path / "new", fresh + [fooled])
+    new = _folder(tmp_path / "new", fresh + [fooled], config={**CONFIG, "protocol": {"site_seed": 101}})  # another site
     res = CliRunner().invoke(app, ["bench", "accept", str(new), str(folder), "--check", "--out", str(tmp_path / "chk")])
     assert res.exit_code == 0, res.output
     got = json.loads((tmp_path / "chk" / "accept-check.json").read_text())
@@ -159,3 +178,78 @@ def test_check_refuses_options_that_do_nothing(tmp_path):
         res = CliRunner().invoke(app, ["bench", "accept", str(folder), "--out", str(tmp_path / "c"), *extra])
         assert res.exit_code == 2 and says in res.output and "Traceback" not in res.output, res.output
         assert not (tmp_path / "c").exists()
+
+
+def test_a_row_in_several_folders_counts_once(tmp_path):
+    """Found by probing: a folder given twice, or a merged folder with its shards, counted its poses twice (a
+    third of the bound --check reported). A merged copy holds its rows as judged at the merge, and the same
+    row run twice differs in its runtime: still the same row."""
+    rows = _rows()
+    folder = _folder(tmp_path, rows)
+    merged = _folder(tmp_path, [{**judged(r), "runtime_s": 9.0} for r in rows], "merged")
+    assert len(calibration_rows([folder, folder, merged])) == 400
+    res = CliRunner().invoke(app, ["bench", "accept", str(folder), str(folder), str(merged), "--out", str(tmp_path / "acc")])
+    assert res.exit_code == 0, res.output
+    assert json.loads((tmp_path / "acc" / "accept.json").read_text())["rows"] == 400
+    res = CliRunner().invoke(app, ["bench", "accept", str(folder), str(merged), "--check", "--out", str(tmp_path / "chk")])
+    assert res.exit_code == 0, res.output
+    assert json.loads((tmp_path / "chk" / "accept-check.json").read_text())["matchers"]["all"]["rows"] == 400
+
+
+def test_rows_of_other_experiments_or_weights_are_not_duplicates(tmp_path):
+    """sun-az and sun-el both have query 0 of sift, as have two runs with other weights: all of them count."""
+    rows = _rows()
+    folder = _folder(tmp_path, rows)
+    other_exp = _folder(tmp_path, rows, "el", {**CONFIG, "experiment": "sun-el"})
+    other_weights = _folder(tmp_path, rows, "w", {**CONFIG, "matchers": {"sift": "sift", "disk-lg": "disk-v2"}})
+    assert len(calibration_rows([folder, other_exp])) == 800
+    assert len(calibration_rows([folder, other_weights])) == 600  # the sift rows are the same ones
+
+
+def test_rows_that_differ_between_folders_are_refused(tmp_path):
+    rows = _rows()
+    folder = _folder(tmp_path, rows)
+    other = _folder(tmp_path, [{**r, "pose_error_m": 99.0} if r["query"] < 40 else r for r in rows], "other")
+    with pytest.raises(UserError, match=f"^40 rows differ between {folder} and {other} for the same configuration"):
+        calibration_rows([folder, other])
+    for extra in ([], ["--check"]):
+        res = CliRunner().invoke(app, ["bench", "accept", str(folder), str(other), *extra, "--out", str(tmp_path / "acc")])
+        assert res.exit_code == 2 and "40 rows differ" in res.output and "Traceback" not in res.output, res.output
+        assert len(res.output.strip().splitlines()) == 1 and not (tmp_path / "acc").exists()
+
+
+def test_install_is_refused_from_a_sample_that_cannot_show_one_percent(tmp_path, monkeypatch):
+    """Found by probing: thresholds fitted on 47 poses (1 wrong) would have replaced localize's calibration."""
+    installed = tmp_path / "acceptance.json"
+    monkeypatch.setattr("mbl.bench.accept.CALIBRATION_FILE", installed)
+    folder = _folder(tmp_path, _rows(47, seed=3))
+    res = CliRunner().invoke(app, ["bench", "accept", str(folder), "--out", str(tmp_path / "acc"), "--install"])
+    assert res.exit_code == 2 and "--install refused" in res.output and "about 300" in res.output, res.output
+    assert "ok poses at the default level" in res.output and len(res.output.strip().splitlines()) == 1
+    assert not installed.exists() and not (tmp_path / "acc").exists()
+    res = CliRunner().invoke(app, ["bench", "accept", str(folder), "--out", str(tmp_path / "acc")])
+    assert res.exit_code == 0, res.output
+    assert "| no |" in (tmp_path / "acc" / "accept.md").read_text()
+
+
+def test_a_sample_the_size_of_the_installed_calibrations_would_still_install():
+    """mbl/acceptance.json was fitted on 1308 poses, 1173 of them ok at the default level with 3 wrong
+    (docs/results/accept/accept.md): its 95% bound, 0.66%, shows 1%; with 0-2 wrong even more so."""
+    def pooled(ok, wrong):
+        return {"pooled": {"default": {"ok": ok, "ok_wrong": wrong, "bound": wrong_rate_bound(wrong, ok)}}}
+
+    for wrong in range(4):
+        check_installable(pooled(1173, wrong))
+    check_installable(pooled(300, 0))
+    for ok, wrong in ((250, 0), (1173, 8)):
+        with pytest.raises(UserError, match=f"has {ok} ok poses at the default level \\({wrong} wrong\\)"):
+            check_installable(pooled(ok, wrong))
+
+
+def test_bench_help_names_every_subcommand():
+    """Found by probing: the group's description left out sun-val and accept."""
+    res = CliRunner().invoke(app, ["bench", "--help"], terminal_width=400)
+    assert res.exit_code == 0
+    intro = res.output.split("Options")[0]
+    for name in ("accuracy", "speed", "val", "sun-val", "render", "accept", "merge"):
+        assert f"(`{name}`)" in intro, name

@@ -10,13 +10,17 @@ truth (`pose_error_m`). From those rows, pooled over matchers and conditions:
   matcher is named as `localize` will name it (`mbl.acceptance.calibrated_name`): the bench's
   NAME+sfs+relight[+tilt] rows count as NAME+relight[+tilt], since a refined DTM is just a DTM to localize.
 It writes accept.json (the calibration, in the format of mbl/acceptance.json, with the folders it was fitted
-on), accept.md (the operating points) and accept.png (share of right poses kept vs share of wrong poses
+on), accept.md (the operating points, each with the 95% upper bound below and whether it shows the level's
+target) and accept.png (share of right poses kept vs share of wrong poses
 accepted, one line per matcher).
 
 `check_accept` fits nothing: it judges rows with the installed calibration and gives, per matcher, the share
 of the poses marked ok that are wrong and its one-sided 95% upper bound (Clopper-Pearson), which is what
 shows the 1% target on poses the calibration never saw. None wrong of n ok bounds the rate at about 3/n, so
-showing 1% takes some 300 ok poses of a matcher.
+showing 1% takes some 300 ok poses of a matcher. `--install` is refused where the fit's own poses, pooled,
+do not show the default level's 1%.
+
+A row counts once however many of the folders hold it (`mbl.bench.rows.read_results`).
 """
 
 from __future__ import annotations
@@ -41,7 +45,7 @@ from mbl.acceptance import (
 )
 
 from .plots import display_name
-from .rows import evidence_of, judged, read_rows
+from .rows import evidence_of, judged, read_results
 
 TARGETS = {"strict": 0.001, "default": 0.01, "permissive": 0.05}  # share of ok poses that may be wrong
 MIN_CONFIDENCE = {"strict": 0.9, "default": 0.5, "permissive": 0.2}  # never below, whatever the rows say
@@ -50,12 +54,13 @@ BOUND_CONFIDENCE = 0.95  # of the upper bound on the share of ok poses that are 
 
 
 def calibration_rows(folders: list[Path]) -> list[dict]:
-    """Rows with a pose (accepted or refused) and its evidence, from bench accuracy folders."""
-    rows = []
+    """Rows with a pose (accepted or refused) and its evidence, from bench accuracy folders, each row once
+    (a folder given twice, or a merged folder with its shards, would count its poses twice)."""
     for f in folders:
         if not (Path(f) / "rows").is_dir():
             raise UserError(f"{f}: not a bench accuracy folder (no rows/); pass folders `bench accuracy` wrote")
-        rows += [r for r in read_rows(Path(f), judge_rows=False) if r.get("pose_error_m") is not None and r.get("ev_tilt_deg") is not None]
+    rows = [r for r in read_results(folders, judge_rows=False)
+            if r.get("pose_error_m") is not None and r.get("ev_tilt_deg") is not None]
     if not rows:
         raise UserError("no rows with a pose and its evidence in " + ", ".join(map(str, folders)) +
                         "; rerun bench accuracy with this version (older rows lack pose_error_m)")
@@ -127,18 +132,30 @@ def calibrate(rows: list[dict]) -> dict:
             t = levels[lv].get(m, levels[lv]["*"])
             ok = p & (c >= t)
             points[m]["levels"][lv] = {
-                "threshold": round(t, 4), "ok": int(ok.sum()),
+                "threshold": round(t, 4), "ok": int(ok.sum()), "ok_wrong": int((ok & w).sum()),
                 "right_kept": _share((ok & ~w).sum(), (~w).sum()), "wrong_accepted": _share((ok & w).sum(), w.sum()),
-                "wrong_ok": _share((ok & w).sum(), ok.sum())}
+                "wrong_ok": _share((ok & w).sum(), ok.sum()), "bound": _bound((ok & w).sum(), ok.sum())}
+    pooled = {}  # every matcher at its own threshold: what localize's "ok" claims over the whole sample
+    for lv in ACCEPT_LEVELS:
+        n, bad = (sum(pt["levels"][lv][k] for pt in points.values()) for k in ("ok", "ok_wrong"))
+        pooled[lv] = {"ok": n, "ok_wrong": bad, "bound": _bound(bad, n)}
     cal = {"features": list(FEATURES), "wrong_m": WRONG_M, "targets": TARGETS, "model": model,
            "levels": {lv: {k: round(v, 4) for k, v in d.items()} for lv, d in levels.items()},
            "rows": len(rows)}
-    return {"calibration": cal, "points": points, "conf": conf, "wrong": wrong, "plausible": ok_plaus,
+    return {"calibration": cal, "points": points, "pooled": pooled, "conf": conf, "wrong": wrong, "plausible": ok_plaus,
             "matcher": list(names)}
 
 
 def _share(a, b) -> float | None:
     return None if b == 0 else round(float(a) / float(b), 4)
+
+
+def _bound(wrong, ok) -> float | None:
+    return None if ok == 0 else round(wrong_rate_bound(int(wrong), int(ok)), 4)
+
+
+def _shown(bound: float | None, level: str) -> str:
+    return "-" if bound is None else ("yes" if bound <= TARGETS[level] else "no")
 
 
 def _pct(v) -> str:
@@ -151,14 +168,22 @@ def report(res: dict, sources: list[Path]) -> str:
              f"{cal['rows']} poses (accepted or refused by the localizer) from {', '.join(map(str, sources))}; "
              f"wrong = more than {WRONG_M:g} m from the truth. Confidence: a logistic model of the evidence "
              f"({'; '.join(FEATURES)}), fitted on all of them.", "",
-             "| matcher | poses | right / wrong | level | threshold | ok | right kept | wrong accepted | wrong among ok |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             f"The bound is the one-sided {BOUND_CONFIDENCE:.0%} upper bound on the share of ok poses that are wrong; "
+             "a level's target (" + ", ".join(f"{lv} {t:.1%}" for lv, t in TARGETS.items()) + ") is shown where the "
+             "bound is at or below it. With none wrong that takes about 3000, 300 and 60 ok poses; with fewer, the "
+             "thresholds are a guess the sample cannot check.", "",
+             "| matcher | poses | right / wrong | level | threshold | ok | right kept | wrong accepted | wrong among ok "
+             "| bound | target shown |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for m, pt in res["points"].items():
         for lv, v in pt["levels"].items():
             lines.append(f"| {display_name(m)} | {pt['poses']} | {pt['right']} / {pt['wrong']} | {lv} | "
                          f"{v['threshold']:.2f} | {v['ok']} | {_pct(v['right_kept'])} | {_pct(v['wrong_accepted'])} | "
-                         f"{_pct(v['wrong_ok'])} |")
-    lines += ["", "Thresholds per level (`*`: pooled, for matchers without rows): " + "; ".join(f"{lv} {d}" for lv, d in cal["levels"].items()), "",
+                         f"{_pct(v['wrong_ok'])} | {_pct(v['bound'])} | {_shown(v['bound'], lv)} |")
+    lines += ["", "Pooled, each matcher at its threshold: " + "; ".join(
+        f"{lv} {v['ok']} ok, {v['ok_wrong']} wrong, bound {_pct(v['bound'])} (target shown: {_shown(v['bound'], lv)})"
+        for lv, v in res["pooled"].items()) + ". `--install` needs the default level's shown.",
+              "", "Thresholds per level (`*`: pooled, for matchers without rows): " + "; ".join(f"{lv} {d}" for lv, d in cal["levels"].items()), "",
               "![share of right poses kept vs share of wrong poses accepted](accept.png)", ""]
     return "\n".join(lines)
 
@@ -196,6 +221,8 @@ def run_accept(folders: list[str | os.PathLike], out: str | os.PathLike, install
     calibration localize uses (mbl/acceptance.json)."""
     sources = [Path(f) for f in folders]
     res = calibrate(calibration_rows(sources))
+    if install:
+        check_installable(res)
     res["calibration"]["sources"] = [str(p) for p in sources]  # what a check must not count as out of sample
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -206,6 +233,16 @@ def run_accept(folders: list[str | os.PathLike], out: str | os.PathLike, install
     if install:
         write_json(CALIBRATION_FILE, res["calibration"])
     return res
+
+
+def check_installable(res: dict) -> None:
+    """Refuse to install a calibration whose own sample cannot show the default level's target: every
+    localize would then claim a 1% it was never shown to hold."""
+    p, target = res["pooled"]["default"], TARGETS["default"]
+    if p["bound"] is None or p["bound"] > target:
+        raise UserError(f"--install refused: the fit has {p['ok']} ok poses at the default level ({p['ok_wrong']} wrong), "
+                        f"too few to show its {target:.0%} target (95% bound {_pct(p['bound'])}); installing needs about "
+                        "300 (more where some are wrong): add rows, or leave out --install to read the fit")
 
 
 def wrong_rate_bound(wrong: int, ok: int, level: float = BOUND_CONFIDENCE) -> float:

@@ -42,8 +42,9 @@ def register(app: typer.Typer) -> None:
     from mbl.matchers import MATCHERS
 
     bench = typer.Typer(help="Benchmarks: the paper's accuracy experiments (`accuracy`), matcher runtime "
-                        "(`speed`), checkpoints on held-out triplets (`val`), render speed (`render`), merging "
-                        "shards (`merge`).", no_args_is_help=True)
+                        "(`speed`), checkpoints on held-out triplets (`val`), matchers under a moved sun on "
+                        "triplets (`sun-val`), render speed (`render`), pose acceptance calibrated from accuracy "
+                        "rows (`accept`), merging shards (`merge`).", no_args_is_help=True)
     app.add_typer(bench, name="bench")
 
     @bench.command("accuracy")
@@ -281,6 +282,8 @@ def register(app: typer.Typer) -> None:
         """Merge shards' rows of one experiment and configuration, then write errors.csv, summary.md, plots."""
         from mbl.bench.merge import merge_results
 
+        if into is not None:
+            check_writable(into, "--into", folder=True)
         rep = merge_results(folders, into)
         console.print(f"wrote {rep['summary']}, {rep['errors']} ({rep['rows']} of {rep['expected_rows']} rows) and "
                       f"{len(rep['plots'])} plots", highlight=False)
