@@ -1,5 +1,6 @@
 """A map's metadata: its acquisition sun (from the render JSON beside it, a synthetic site's `site.json`
-for baked shading, or a PDS3 label for HiRISE) and the site it shows."""
+for baked shading, or a PDS3 label for HiRISE) and the site it shows; and `read_metadata`, the one reader
+of those JSON files (a map's sidecar, a site's `site.json`), so a damaged one reads the same everywhere."""
 
 from __future__ import annotations
 
@@ -10,6 +11,25 @@ from .errors import UserError
 from .fileio import read_json
 from .layout import SITE_FILES, SITE_JSON, sidecar_of
 from .sun import check_sun
+
+# what `read_metadata` calls a damaged file, and what to do about it
+MAP_SIDECAR = "map sidecar"
+SITE_METADATA = "site metadata"
+_REMEDY = {MAP_SIDECAR: "fix or remove it",  # a map reads without its sidecar
+           SITE_METADATA: "fix it or make the site again"}  # a folder is no site without its site.json
+
+
+def read_metadata(path: str | os.PathLike, what: str = MAP_SIDECAR) -> dict:
+    """A JSON object of metadata (`what`: MAP_SIDECAR, a map's <name>.json, or SITE_METADATA, a site's
+    site.json), or a one-line UserError where it is damaged: unreadable, not JSON, or not an object."""
+    path = Path(path)
+    try:
+        meta = read_json(path)
+    except (OSError, ValueError) as exc:  # ValueError: JSONDecodeError and UnicodeDecodeError
+        raise UserError(f"{path}: unreadable {what} ({exc}); {_REMEDY[what]}") from None
+    if not isinstance(meta, dict):
+        raise UserError(f"{path}: unreadable {what} (a JSON {type(meta).__name__}, not an object); {_REMEDY[what]}")
+    return meta
 
 
 def required_map_sun(path: str | os.PathLike) -> tuple[float, float]:
@@ -35,15 +55,14 @@ def map_sun_from_metadata(path: str | os.PathLike) -> tuple[float, float] | None
     path = Path(path)
     side = sidecar_of(path)
     if side.exists() and side != path:
-        sun = _json_sun(read_json(side), side)
+        sun = _json_sun(read_metadata(side).get("sun"), f"{side} sun")
         if sun is not None:
             return sun
     site_json = path.parent / SITE_JSON
     if path.name == SITE_FILES["ortho"][0] and site_json.exists():
-        products = read_json(site_json).get("provenance", {}).get("products", {})
-        baked = (products.get("ortho") or {}).get("baked_sun")
-        if baked:
-            return check_sun((baked["elevation_deg"], baked["azimuth_deg"]), f"{site_json} baked_sun")
+        sun = _json_sun(_baked_sun(read_metadata(site_json, SITE_METADATA)), f"{site_json} baked_sun")
+        if sun is not None:
+            return sun
     labels = [path] if path.suffix.lower() in (".lbl", ".img") else [path.with_suffix(".LBL"), path.with_suffix(".lbl")]
     for label in labels:
         if label.exists():
@@ -61,20 +80,26 @@ def map_site(path: str | os.PathLike) -> str | None:
         sources.append((path.parent / SITE_JSON, "name"))
     for source, key in sources:
         if source.exists():
-            try:
-                meta = read_json(source)
-            except ValueError as exc:
-                raise UserError(f"{source}: not valid JSON ({exc}); fix or remove it") from None
-            if isinstance(meta, dict) and meta.get(key):
+            meta = read_metadata(source, SITE_METADATA if key == "name" else MAP_SIDECAR)
+            if meta.get(key):
                 return str(meta[key])
     return None
 
 
-def _json_sun(meta, where) -> tuple[float, float] | None:
-    sun = meta.get("sun") if isinstance(meta, dict) else None
+def _baked_sun(site_meta: dict):
+    """provenance.products.ortho.baked_sun of a synthetic site; None elsewhere: an imported site lists
+    its products (a list, with no sun)."""
+    block = site_meta
+    for key in ("provenance", "products", "ortho", "baked_sun"):
+        block = block.get(key) if isinstance(block, dict) else None
+    return block
+
+
+def _json_sun(sun, where: str) -> tuple[float, float] | None:
+    """A {"elevation_deg", "azimuth_deg"} block as a checked sun; None where there is no such block."""
     if not isinstance(sun, dict) or "elevation_deg" not in sun or "azimuth_deg" not in sun:
         return None
-    return check_sun((sun["elevation_deg"], sun["azimuth_deg"]), f"{where} sun")
+    return check_sun((sun["elevation_deg"], sun["azimuth_deg"]), where)
 
 
 def _label_sun(label_path: Path) -> tuple[float, float] | None:

@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 
 from .errors import UserError
-from .fileio import read_json
 from .frames import Grid
 from .geotiff import Raster
 from .layout import SITE_JSON
+from .map_sun import SITE_METADATA, read_metadata
 from .site_folder import Site
 from .synth import synth_site
 
@@ -28,9 +28,10 @@ def load_site(folder: str | os.PathLike | None = None) -> Site:
     if not (folder / SITE_JSON).exists():
         raise UserError(f"{folder}: not a site folder (no {SITE_JSON}); make one with "
                         "`mars-mbl site synth --out DIR` or `mars-mbl site import`")
-    meta = read_json(folder / SITE_JSON)
+    meta = read_metadata(folder / SITE_JSON, SITE_METADATA)
+    files = meta.get("files")
     for layer in ("dtm", "ortho"):
-        if layer not in meta.get("files", {}):
+        if not isinstance(files, dict) or layer not in files:
             raise UserError(f"{folder}/{SITE_JSON} lists no {layer}; the site is incomplete, recreate it")
     return Site(folder, meta)
 

@@ -397,3 +397,24 @@ def test_help_gives_every_option_its_unit():
     text = " ".join(runner.invoke(app, ["fly", "--help"]).output.replace("│", " ").split())  # unwrapped
     for unit in ("metres", "fraction", "degrees", "LMST", "pixels", "standard deviations", "metres per second"):
         assert unit in text
+
+
+# ------------------------------------------------------------------------------- fly by night
+
+
+def test_a_flight_taking_off_at_night_is_refused_in_lmst(tiny_site, tmp_path, no_blender):
+    """Found by probing: `--date D --lmst 18:20` was told to "pick a UTC in the martian day"."""
+    res = runner.invoke(app, ["fly", "--site", str(tiny_site.folder), "--date", "2031-05-10", "--lmst", "18:20",
+                              "--altitude", "10", "--length", "40", "--size", "160x120", "--out", str(tmp_path / "f")])
+    assert_one_line_error(res, "the sun is below the horizon then")
+    assert "LMST in the martian day" in res.output and "UTC" not in res.output
+    assert not (tmp_path / "f").exists()
+
+
+def test_a_sun_that_sets_during_the_flight_is_refused(tiny_site):
+    from mbl.fly.flight import FlyConfig, _fix_suns
+
+    cfg = FlyConfig(date="2031-05-10", lmst="16:00")
+    assert len(_fix_suns(tiny_site, np.array([10.0, 60.0]), cfg)) == 2
+    with pytest.raises(UserError, match=r"the sun sets during the flight .* 14400 s after take-off.*earlier --lmst"):
+        _fix_suns(tiny_site, np.array([10.0, 4 * 3600.0]), cfg)

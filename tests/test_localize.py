@@ -249,6 +249,29 @@ def test_a_failure_under_a_moved_sun_suggests_relighting(scene, tmp_path, query_
         assert "hint" not in res.output
 
 
+@pytest.mark.parametrize("site_json", ["imported", "damaged"])
+def test_a_failure_on_a_site_ortho_without_a_readable_sun_is_a_result_without_a_hint(scene, tmp_path, site_json):
+    """Found by probing: on an imported site's ortho (its site.json lists its products, with no sun) or beside
+    a damaged site.json, the moved-sun hint crashed after the failed pose was written (exit 1)."""
+    ortho = scene.site.ortho()
+    write_geotiff(tmp_path / "ortho.tif", ortho.data, ortho.grid)
+    if site_json == "imported":
+        write_json(tmp_path / "site.json", {"name": "imp", "provenance": {"source": "import", "products": [
+            {"role": "dtm", "path": "/data/dtm.tif"}, {"role": "ortho", "path": "/data/ortho.tif"}]}})
+    else:
+        (tmp_path / "site.json").write_text("{")
+    q = tmp_path / "grey.png"
+    cv2.imwrite(str(q), np.full((480, 640), 128, np.uint8))
+    meta = json.loads((scene.folder / "q.json").read_text())
+    write_json(tmp_path / "grey.json", {**meta, "sun": {"elevation_deg": 10.0, "azimuth_deg": 90.0}})
+    out = tmp_path / "pose.json"
+    res = runner.invoke(app, ["localize", str(q), "--map", str(tmp_path / "ortho.tif"), "--dtm", str(scene.dtm),
+                              "--matcher", "sift", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "failed:" in res.output and "hint" not in res.output
+    assert json.loads(out.read_text())["status"] == "failed"
+
+
 @pytest.mark.parametrize("yaw_prior, matcher, hinted", [(None, "disk-lg", True), ("20", "disk-lg", False),
                                                          (None, "sift", False)])
 def test_a_failed_upright_matcher_without_a_heading_suggests_the_yaw_prior(scene, tmp_path, monkeypatch,

@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 from martian_cli.errors import UserError
 from martian_cli.fileio import write_json
 from martian_cli.frames import Grid, MarsCRS
-from martian_cli.geotiff import read_grid, write_geotiff
+from martian_cli.geotiff import Raster, read_grid, write_geotiff
 from martian_cli.site import resample_to
 from mbl.acceptance import FEATURES
 from mbl.cache import FeatureCache
@@ -280,3 +280,48 @@ def test_a_principal_point_off_the_image_is_refused(cx, cy):
     with pytest.raises(UserError, match=r"principal point .* lies off the 320x240 image"):
         camera_from_dict(d)
     camera_from_dict({**d, "cx": 159.5, "cy": 119.5})  # the image's centre is fine
+
+
+# ------------------------------------------------------------------- a DTM against the map's own depth
+
+
+class _Matching(Exception):
+    """Raised where matching would start: the checks before it passed."""
+
+
+def _scaled(raster, relief: float, offset: float = 0.0) -> np.ndarray:
+    z = raster.data.astype(np.float32)
+    med = np.nanmedian(z)
+    return med + relief * (z - med) + offset
+
+
+@pytest.mark.parametrize("relief, samples", [(1.0, None), (20.0, None), (1.0, 5000)])
+def test_a_dtm_of_another_site_than_the_maps_depth_is_refused(scene, tmp_path, monkeypatch, relief, samples):
+    """Found by probing: a rendered map with another site's DTM gave an ok pose 7.7 m off, confidence 0.9993.
+    The map's own depth (z_top - depth) says so; the same site's other DTM (the true surface, smoother and
+    noisier relative to it) 50 m higher agrees, on gentle relief and on 20 times rougher, and compared on
+    every pixel or (`samples`) on a stride."""
+    if samples is not None:
+        monkeypatch.setattr(sys.modules["mbl.localize.inputs"], "DTM_COMPARE_SAMPLES", samples)
+    ortho, dtm, truth = scene.site.ortho(), scene.site.dtm(), scene.site.read("truth_surface")
+    z = resample_to(Raster(_scaled(dtm, relief), dtm.grid), ortho.grid)
+    z_top = float(np.ceil(np.nanmax(z) + 1.0))
+    write_geotiff(tmp_path / "m.tif", ortho.data, ortho.grid)
+    write_geotiff(tmp_path / "m_depth.tif", z_top - z, ortho.grid)
+    write_json(tmp_path / "m.json", {"z_top": z_top})
+    write_geotiff(tmp_path / "other.tif", np.flipud(_scaled(dtm, relief)), dtm.grid)  # same relief, other shape
+    write_geotiff(tmp_path / "same.tif", _scaled(truth, relief, offset=50.0), truth.grid)
+
+    def matching(*a, **k):
+        raise _Matching
+
+    monkeypatch.setattr(sys.modules["mbl.localize"], "match_windows", matching)
+    with pytest.raises(_Matching):
+        localize(scene.query, tmp_path / "m.tif", dtm=tmp_path / "same.tif", matcher="sift")
+    out = tmp_path / "pose.json"
+    res = runner.invoke(app, ["localize", str(scene.query), "--map", str(tmp_path / "m.tif"), "--dtm",
+                              str(tmp_path / "other.tif"), "--matcher", "sift", "--out", str(out)])
+    assert res.exit_code == 2, res.output
+    message = res.output.strip()
+    assert "\n" not in message and f"--dtm {tmp_path / 'other.tif'} disagrees with the map's own depth" in message
+    assert "drop --dtm to use the map's depth" in message and not out.exists()

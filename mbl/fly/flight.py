@@ -33,7 +33,7 @@ from martian_cli.progress import progress_bar
 from martian_cli.render import MapRequest, SiteRenderer, check_elevation, make_sun
 from martian_cli.render_files import write_map, write_observation
 from martian_cli.site import Site, load_site, sample_bilinear
-from martian_cli.sun import Sun, parse_date, parse_lmst, sun_for
+from martian_cli.sun import Sun, daytime_sun, format_hms, parse_date, parse_lmst, sun_for
 from mbl.cache import content_stamp
 from mbl.gravity_pnp import imu_tilt_reading
 from mbl.localize import LocalizeConfig, localize, resolve_map_sun
@@ -229,13 +229,19 @@ def _pose(renderer: SiteRenderer, traj: Trajectory, k: int):
 
 
 def _fix_suns(s: Site, t_s: np.ndarray, cfg: FlyConfig) -> list[Sun]:
-    """The flight's sun at each fix: fixed, or Mars24 at take-off plus the flight time."""
+    """The flight's sun at each fix: fixed, or Mars24 at take-off plus the flight time; a sun that is
+    down at take-off or at a fix is refused in terms of the --lmst the flight was given."""
     if cfg.sun is not None:
         return [make_sun(s, el=cfg.sun[0], az=cfg.sun[1])] * len(t_s)
     lat, lon = s.center_latlon
+    daytime_sun(lat, lon, date=cfg.date, lmst=cfg.lmst)  # refuses a night take-off, naming the LMST
     takeoff = sun_for(lat, lon, date=cfg.date, lmst=cfg.lmst).utc
-    return [make_sun(s, utc=(takeoff + dt.timedelta(seconds=float(t))).isoformat().replace("+00:00", "Z"))
-            for t in t_s]
+    fixes = [sun_for(lat, lon, utc=takeoff + dt.timedelta(seconds=float(t))) for t in t_s]
+    for t, pos in zip(t_s, fixes, strict=True):
+        if pos.elevation_deg <= 0.0:
+            raise UserError(f"the sun sets during the flight (elevation {pos.elevation_deg:.1f} deg at the fix {t:.0f} s "
+                            f"after take-off, LMST {format_hms(pos.lmst_hours)}); take off earlier: pick an earlier --lmst")
+    return [pos.to_sun() for pos in fixes]
 
 
 def _map_sun(s: Site, cfg: FlyConfig) -> Sun:

@@ -3,7 +3,8 @@
     result = localize("q.png", "maps/m.tif", dtm="site/dtm.tif", prior=(x, y), matcher="sift")
 
 `localize` runs the stages in order, each a module of this package:
-    inputs   the query, its camera, the map, the outputs and the suns, checked before any work
+    inputs   the query, its camera, the map, the outputs, a --dtm against the map's own depth and the
+             suns, checked before any work
     query    the query turned north-up by its yaw prior, resized and encoded once
     windows  each map window read (from the map or its relit area), skipped when its elevation is invalid
              or it is mostly shadow, encoded (or taken from the feature cache), matched, back-projected
@@ -41,6 +42,7 @@ from ..matchers import Matcher, default_matcher, make_matcher
 from ..search import layout_windows, search_area, window_shape, windows_box
 from .config import CONFIGS, LocalizeConfig, load_config
 from .inputs import (
+    check_dtm_of_map,
     matcher_sun,
     read_inputs,
     relight_suns,
@@ -66,7 +68,8 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
     """Localize one query image against a georeferenced map; returns the pose result (see module doc).
 
     query: image path or array (then `camera` is required); map_path: grayscale GeoTIFF; dtm: elevation
-    GeoTIFF (else the map's `_depth.tif` + `z_top` of its json); camera: PinholeCamera, dict or JSON path
+    GeoTIFF (else the map's `_depth.tif` + `z_top` of its json; refused where both exist and their shapes
+    disagree, `inputs.check_dtm_of_map`); camera: PinholeCamera, dict or JSON path
     (default QUERY.json); prior: (x, y[, z]) map-CRS metres; prior_sigma: (sx, sy) metres, search the
     3-sigma box; yaw_prior_deg: query heading (compass), the query is turned north-up before matching;
     matcher: registry name or a Matcher (default: `default_matcher()`); weights: checkpoint for
@@ -97,6 +100,7 @@ def localize(query, map_path: str | os.PathLike, *, dtm: str | os.PathLike | Non
     # a relit area reaches past the windows: cast shadows and the relight's filters come in from outside
     box = windows_box(grid, windows, 0 if suns is None else int(math.ceil(cfg.relight_margin_m / grid.res)))
     elevation = open_elevation(inputs.map_path, grid, box.grid(grid).bounds, dtm)
+    check_dtm_of_map(inputs.map_path, grid, box, elevation, dtm)
     cfg = cfg.for_matcher(m)
     wc = open_cache(cache, inputs.map_path, m, elevation, cfg, suns, box)
     times["load"] = time.perf_counter() - t_start

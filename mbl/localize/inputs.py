@@ -1,5 +1,6 @@
 """Localization's inputs, all checked before any work so bad input fails fast with one line: the query
-image and its camera, the map, the outputs, the prior, and the suns a relight needs."""
+image and its camera, the map, the outputs, the prior, a --dtm against the map's own depth, and the suns
+a relight needs."""
 
 from __future__ import annotations
 
@@ -21,6 +22,8 @@ from martian_cli.map_sun import required_map_sun
 from martian_cli.relight_config import RelightConfig
 from martian_cli.sun import check_sun, daytime_sun
 
+from ..geometry import DepthElevation, Elevation, map_sidecar, sidecar_z_top
+from ..search import PixelBox
 from .config import LocalizeConfig
 
 
@@ -108,6 +111,55 @@ def check_outputs_of(out, viz, query_path, map_path: Path, dtm, camera) -> None:
     cam_path = camera if isinstance(camera, (str, os.PathLike)) else None
     check_outputs({"--out": out, "--viz": viz},
                   [query_path, map_path, MapFiles(map_path).depth, dtm, cam_path])
+
+
+# ------------------------------------------------------------------- a DTM against the map's depth
+
+# Measured on 256 m synthetic sites rendered at 0.5 m (RMS of DTM - map elevation after their median
+# offset, whole map): DTMs of the same site agree within 0.16-0.62 m on gentle relief (2 m RMS: the true
+# surface, stereo-failure patches, the DTM smoothed by up to 12 m) and 1.35 m on a rough one (20 m RMS);
+# other sites' disagree by 1.85-3.0 m on gentle relief and 20 m on the rough one. Both grow with the
+# relief, so the bound does: the larger of a floor and a share of the map's relief, about twice the worst
+# same-site case and half the closest other site on either relief.
+DTM_DISAGREE_FLOOR_M = 1.0
+DTM_DISAGREE_RELIEF_FRACTION = 0.5  # of the map's own relief, RMS about its median
+DTM_COMPARE_SAMPLES = 1 << 20  # map pixels compared at most, on an odd stride (so on pixel centres)
+DTM_COMPARE_MIN_SAMPLES = 100  # fewer in common is no evidence either way
+
+
+def check_dtm_of_map(map_path: Path, grid: Grid, box: PixelBox, elevation: Elevation, dtm) -> None:
+    """Refuse a --dtm (`elevation`) whose shape disagrees with the map's own depth (a rendered map's
+    <name>_depth.tif with z_top) over `box`, the part of the map localization reads: it is of another
+    site, and would give a wrong pose with high confidence. A datum offset alone is no disagreement."""
+    depth = MapFiles(map_path).depth
+    z_top = sidecar_z_top(map_sidecar(map_path))
+    if dtm is None or z_top is None or not depth.exists():
+        return
+    try:
+        own = DepthElevation(depth, grid, z_top)
+    except UserError:  # a depth off the map's grid: nothing to compare, and --dtm replaces it
+        return
+    area = box.grid(grid)
+    k = math.ceil(math.sqrt(area.width * area.height / DTM_COMPARE_SAMPLES))
+    k += 1 - k % 2
+    off = k // 2  # pixel off + i*k is the centre of pixel i of the grid k times coarser
+    coarse = Grid(area.x0, area.y0, area.res * k, len(range(off, area.width, k)), len(range(off, area.height, k)),
+                  area.crs)
+    rows = k * max(1, (1 << 22) // (k * area.width))  # depth read in bands of ~4 Mpx to bound memory
+    mine = np.concatenate([own.window(area.window(0, r, area.width, min(rows, area.height - r)))[off::k, off::k]
+                           for r in range(0, area.height, rows)])
+    theirs = elevation.window(coarse)
+    ok = np.isfinite(mine) & np.isfinite(theirs)
+    if ok.sum() < DTM_COMPARE_MIN_SAMPLES:
+        return
+    diff = theirs[ok] - mine[ok]
+    rms = float(np.sqrt(np.mean((diff - np.median(diff)) ** 2)))
+    relief = float(np.sqrt(np.mean((mine[ok] - np.median(mine[ok])) ** 2)))
+    bound = max(DTM_DISAGREE_FLOOR_M, DTM_DISAGREE_RELIEF_FRACTION * relief)
+    if rms > bound:
+        raise UserError(f"--dtm {dtm} disagrees with the map's own depth ({depth.name}) by {rms:.1f} m RMS (the "
+                        f"same site's DTM agrees within ~{bound:.1f} m here): is it of another site? drop --dtm "
+                        "to use the map's depth")
 
 
 # ------------------------------------------------------------------------------------- the suns
