@@ -324,5 +324,5 @@ def daytime_sun(site_lat: float, site_lon: float, utc: dt.datetime | str | None 
     pos = sun_for(site_lat, site_lon, utc=utc, date=date, lmst=lmst)
     if pos.elevation_deg <= 0.0:
         raise UserError(f"the sun is below the horizon then (elevation {pos.elevation_deg:.1f} deg at LMST "
-                        f"{format_hms(pos.lmst_hours)}{where}); pick a {'UTC' if lmst is None else 'LMST'} in the martian day")
+                        f"{format_hms(pos.lmst_hours)}{where}); pick {'a UTC' if lmst is None else 'an LMST'} in the martian day")
     return pos.to_sun()

@@ -7,7 +7,6 @@ NaN-aware) or from the map's orthographic depth (`<name>_depth.tif`, z = z_top -
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +19,7 @@ from martian_cli.filters import fill_speckles
 from martian_cli.frames import Grid, PinholeCamera
 from martian_cli.geotiff import Raster, read_dtm_grid, read_geotiff, read_grid
 from martian_cli.layout import MapFiles, sidecar_of
+from martian_cli.map_sun import read_metadata
 from martian_cli.site import resample_to, sample_pixels
 
 # ------------------------------------------------------------------------------------ elevation
@@ -102,12 +102,7 @@ class DepthElevation(Elevation):
 def map_sidecar(map_path: str | os.PathLike) -> dict | None:
     """The renderer's `<name>.json` beside `<name>.tif`, or None."""
     p = sidecar_of(map_path)
-    if not p.exists():
-        return None
-    try:
-        return json.loads(p.read_text())
-    except (OSError, ValueError) as exc:
-        raise UserError(f"{p}: unreadable map sidecar ({exc}); fix or remove it") from None
+    return read_metadata(p) if p.exists() else None  # a damaged one: the line every command gives
 
 
 def sidecar_z_top(meta: dict | None) -> float | None:

@@ -285,7 +285,7 @@ def _bad(site, tmp):
                                      "not a checkpoint torch can load safely"),
         "map without georeferencing": (["--map", str(tmp / "plain.tif")], "no georeferencing"),
         "map of another site": (["--map", str(_site_map(site, tmp, {"site": "synth-seed99-256m"}))],
-                                "rendered from site 'synth-seed99-256m'"),
+                                "is of site 'synth-seed99-256m'"),
     }, common
 
 

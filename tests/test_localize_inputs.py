@@ -48,6 +48,7 @@ def _bad_inputs(scene, tmp):
                                     "cx": 23.5, "cy": 23.5})
     return {
         "missing query": ([str(tmp / "nope.png"), "--map", m, "--dtm", d], "no such query image"),
+        "query folder": ([str(tmp), "--map", m, "--dtm", d], "is a folder; give the query image file"),
         "unreadable query": ([str(tmp / "text.png"), "--map", m, "--dtm", d, "--camera", cam], "not a readable image"),
         "missing map": ([q, "--map", str(tmp / "nope.tif"), "--dtm", d], "no such file"),
         "no georeferencing": ([q, "--map", str(tmp / "plain.tif"), "--dtm", d], "no georeferencing"),

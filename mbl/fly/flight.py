@@ -177,7 +177,7 @@ def _map_grid(s: Site, renderer: SiteRenderer, map_path: Path | None) -> Grid:
         raise UserError(f"--map {map_path}: its CRS {grid.crs.to_dict()} is not the site's {site_crs.to_dict()}")
     shows = map_site(map_path)
     if shows and shows != s.name:  # same CRS, other ground: every fix would fail
-        raise UserError(f"--map {map_path} was rendered from site {shows!r} (its .json), not --site "
+        raise UserError(f"--map {map_path} is of site {shows!r} (its metadata), not --site "
                         f"{s.name!r}; give that site or a map of this one")
     return grid
 

@@ -74,13 +74,15 @@ def check_tilt_prior(tilt_prior_deg, sigma_deg: float) -> None:
 
 
 def read_query(path: str | os.PathLike) -> np.ndarray:
-    """A grayscale query image as uint8 (8/16-bit PNG or TIFF, colour averaged)."""
+    """A grayscale query image as uint8 (8/16-bit PNG or TIFF, or JPEG; colour averaged)."""
     path = Path(path)
+    if path.is_dir():
+        raise UserError(f"{path}: is a folder; give the query image file")
     if not path.is_file():
         raise UserError(f"{path}: no such query image")
     img = cv2.imread(str(path), cv2.IMREAD_ANYDEPTH | cv2.IMREAD_GRAYSCALE)
     if img is None:
-        raise UserError(f"{path}: not a readable image (PNG or TIFF expected)")
+        raise UserError(f"{path}: not a readable image (PNG, TIFF or JPEG expected)")
     return to_uint8(img, image_bits(img))
 
 
