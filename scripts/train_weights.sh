@@ -164,6 +164,10 @@ if want ship; then  # model only: the plain pair (the stage-2 pair at its step 3
   plain_geo=geoloftr-ft/step300 plain_loftr=loftr-ft/step300
   [ -f "$R/geoloftr-sunlit-plain/last.pt" ] && [ -f "$R/loftr-sunlit-plain-twin/last.pt" ] && \
     plain_geo=geoloftr-sunlit-plain/last plain_loftr=loftr-sunlit-plain-twin/last
+  # session 15: that pair continued on the four sites (after `sunlit-plain-more`: above it in every |dAZ| bin of
+  # the benchmark validation, both models)
+  [ -f "$R/geoloftr-sunlit-plain-more/last.pt" ] && [ -f "$R/loftr-sunlit-plain-more-twin/last.pt" ] && \
+    plain_geo=geoloftr-sunlit-plain-more/last plain_loftr=loftr-sunlit-plain-more-twin/last
   for ship in "$plain_geo geoloftr_aliked plain" "$plain_loftr loftr_aliked plain" \
               "$relit_geo geoloftr_aliked_relit relit" "$relit_loftr loftr_aliked_relit relit"; do
     read -r run name input <<< "$ship"
