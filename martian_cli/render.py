@@ -247,6 +247,10 @@ class SiteRenderer:
         y = cy if y is None else float(y)
         ground = float(sample_bilinear(self.surface, x, y))
         if not math.isfinite(ground):
+            x0, y0, x1, y1 = self.bounds
+            if x0 <= x <= x1 and y0 <= y <= y1:  # inside the site: a hole in its surface (an imported DTM's)
+                raise UserError(f"the site's surface has no data under the camera at ({x:.2f}, {y:.2f}) (a DTM hole); "
+                                "place the camera elsewhere with --xy")
             raise UserError(f"no terrain under the camera at ({x:.2f}, {y:.2f}); the site covers "
                             f"{_fmt_bounds(self.bounds)} (world metres)")
         R = rotation_from_ypr(yaw, pitch, roll)

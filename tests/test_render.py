@@ -321,6 +321,23 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(render_cli, tiny_site, 
     assert not (tmp_path / "out").exists()
 
 
+def test_a_hole_in_the_surface_under_the_camera_is_named_as_such(render_cli, tiny_site, tmp_path):
+    """Found by probing: a DTM hole at an imported site's centre was reported as a camera off the site."""
+    import shutil
+
+    from martian_cli.geotiff import read_geotiff, write_geotiff
+
+    site = tmp_path / "site"
+    shutil.copytree(tiny_site.folder, site)
+    surface = read_geotiff(site / "truth" / "surface.tif")
+    h, w = surface.data.shape
+    surface.data[h // 2 - 8:h // 2 + 8, w // 2 - 8:w // 2 + 8] = np.nan
+    write_geotiff(site / "truth" / "surface.tif", surface.data, surface.grid)
+    res = render_cli("--el", 10, "--az", 0, "--site", site, "--out", tmp_path / "out")
+    assert res.exit_code == 2 and "no data under the camera" in res.output and "--xy" in res.output, res.output
+    assert len(res.output.strip().splitlines()) == 1 and not (tmp_path / "out").exists()
+
+
 def test_missing_site_is_one_line(render_cli, tmp_path):
     res = render_cli("--el", 10, "--az", 0, "--site", tmp_path / "nowhere", "--out", tmp_path / "out")
     assert res.exit_code == 2 and "not a site folder" in res.output
