@@ -1,11 +1,13 @@
 """Shared fixtures: a tiny synthetic site (made once per test session), a query of it, an isolated cache,
 `mars-mbl render` in-process, a guard that no render starts, the triplet tests' analytic renders
-folder and its triplets, and the training tests' triplets of a flat textured plane (`train_triplets`)."""
+folder and its triplets, the training tests' triplets of a flat textured plane (`train_triplets`), and
+the relight tests' site with a baked map sun (`relight_site`)."""
 
 from __future__ import annotations
 
 import pytest
 import torch
+from relight_scene import MAP_SUN
 from synthetic_query import make_scene
 from train_scene import SIZE, VAL_FRACTION, write_renders
 from triplet_scene import BASE, run_cli, write_fake_renders
@@ -84,3 +86,9 @@ def train_triplets(tmp_path_factory):
     make_triplets(root / "renders", root / "triplets", size=(SIZE, SIZE), windows_per_query=2, min_overlap=0.5,
                   altitude_range=(25.0, 35.0), val_fraction=VAL_FRACTION, progress=False)
     return root / "triplets"
+
+
+@pytest.fixture(scope="session")
+def relight_site(tmp_path_factory):
+    """A 96 m synthetic site whose ortho carries the shading of `relight_scene.MAP_SUN`; its product DTM is noisy."""
+    return synth_site(tmp_path_factory.mktemp("baked") / "site", seed=7, size_m=96.0, bake_sun=MAP_SUN)
